@@ -279,7 +279,7 @@ class ReplayBuffer:
             self.slices[key] = slice(start, start + size)
             start += size
         self.shapes = {"obs": (n, spec.obs_pad), "act": (n, spec.act_pad), "rew": (n,), "next_obs": (n, spec.obs_pad), "done": (n,)}
-        self.storage = torch.zeros(capacity, start, device=device)
+        self.storage = torch.empty(capacity, start, device=device)  # rows past `size` are never read
         self.row = np.zeros(start, dtype=np.float32)
         self.capacity, self.device = capacity, device
         self.pos, self.size = 0, 0
@@ -515,6 +515,7 @@ if __name__ == "__main__":
     obs, _ = env.reset(seed=args.seed)
     obs_np = spec.obs_array(obs)
     ep_return, train_step, global_step = 0.0, 0, 0
+    learn_start_time, learn_start_step = None, 0
     try:
         for global_step in range(args.total_timesteps):
             # every step acts with the policy plus Gaussian noise (paper Table 1, step 5)
@@ -536,6 +537,8 @@ if __name__ == "__main__":
                 obs_np, ep_return = spec.obs_array(obs), 0.0
 
             if rb.size > args.learning_starts:
+                if train_step == 0:
+                    learn_start_time, learn_start_step = time.time(), global_step
                 batch = rb.sample(args.batch_size)
                 qf_loss, td_abs = agents.update_critic(batch)
                 train_step += 1
@@ -570,6 +573,9 @@ if __name__ == "__main__":
                 paper = f" paper_return={result['paper_return']:.2f}" if "paper_return" in result else ""
                 print(f"step={global_step + 1} team_return={result['team_return']:.2f}{paper} SPS={sps} ETA={eta / 60:.1f}min", flush=True)
         global_step += 1
+        elapsed = time.time() - start_time
+        learn_sps = (global_step - learn_start_step) / (time.time() - learn_start_time) if learn_start_time else float("nan")
+        print(f"done: {global_step} steps in {elapsed:.1f}s, SPS={global_step / elapsed:.1f}, SPS while learning={learn_sps:.1f}")
     except KeyboardInterrupt:
         print(f"interrupted at step {global_step}; logs flushed" + (", model saved" if args.save_model else ""))
     finally:

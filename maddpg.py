@@ -1,0 +1,577 @@
+# MADDPG (Lowe et al., 2017) on the mpe2 multi-particle tasks, CleanRL style.
+# Reading of every open detail: SPEC.md sections 1-3 (Wang et al. 2025, Electronics 14(21):4181).
+# Blocks between "# --- shared: NAME ---" and "# --- end shared ---" are repeated verbatim in
+# matd3.py and matd3_ahd.py (tests/test_shared_blocks.py keeps the copies identical).
+import csv
+import importlib
+import os
+import random
+import signal
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn as nn
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment"""
+    seed: int = 1
+    """seed of the experiment"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = False
+    """if toggled, use CUDA when available (64-64 MLPs are usually fastest on the CPU)"""
+    threads: int = 1
+    """number of torch CPU threads"""
+    save_model: bool = False
+    """whether to save the actors to `runs/{run_name}/{exp_name}.cleanrl_model`"""
+    eval_only: bool = False
+    """evaluate the actors of `--load` for `--eval-episodes` episodes and exit"""
+    load: str = ""
+    """path of a `.cleanrl_model` file written by `--save-model`"""
+
+    # Algorithm specific arguments (SPEC section 2, paper Table 5)
+    env_id: str = "simple_spread_v3"
+    """the id of the environment (an mpe2 task or `simple_spread_multigoal`)"""
+    total_timesteps: int = 500_000
+    """total env steps (one step = all agents act once)"""
+    buffer_size: int = 1_000_000
+    """the replay memory buffer size"""
+    batch_size: int = 1024
+    """the batch size of samples from the replay memory"""
+    learning_starts: int = 1024
+    """first update once the buffer holds more than this many transitions"""
+    actor_lr: float = 5e-4
+    """the learning rate of the actors' Adam"""
+    critic_lr: float = 5e-4
+    """the learning rate of the critics' Adam"""
+    gamma: float = 0.95
+    """the discount factor gamma"""
+    tau: float = 0.01
+    """target smoothing coefficient"""
+    max_grad_norm: float = 10.0
+    """gradient norm clip, per agent, for actors and critics"""
+    exploration_noise: float = 0.2
+    """initial std of the Gaussian exploration noise (in the [-1, 1] action space)"""
+    exploration_noise_final: float = 0.05
+    """exploration noise std at the end of the linear decay"""
+    exploration_noise_decay_steps: int = 300_000
+    """env steps of the linear decay; 0 keeps the noise fixed"""
+    policy_frequency: int = 1
+    """actors and targets update every `policy_frequency` critic updates (MADDPG: every one)"""
+    eval_every: int = 1000
+    """evaluate the noiseless policy every this many env steps"""
+    eval_episodes: int = 5
+    """episodes per evaluation"""
+
+
+# --- shared: validation ---
+def check_args(args) -> None:
+    """Exit with a one-line message naming the flag on a bad value (never a traceback)."""
+
+    def fail(flag, why):
+        sys.exit(f"error: --{flag} {why}")
+
+    for name in ("total_timesteps", "buffer_size", "batch_size", "eval_every", "eval_episodes", "threads"):
+        if getattr(args, name) <= 0:
+            fail(name.replace("_", "-"), f"must be positive, got {getattr(args, name)}")
+    if getattr(args, "policy_frequency", 1) <= 0:
+        fail("policy-frequency", f"must be positive, got {args.policy_frequency}")
+    if args.learning_starts < 0:
+        fail("learning-starts", f"must be >= 0, got {args.learning_starts}")
+    if args.batch_size > args.buffer_size:
+        fail("batch-size", f"({args.batch_size}) must not exceed --buffer-size ({args.buffer_size})")
+    if not 0.0 < args.tau <= 1.0:
+        fail("tau", f"must be in (0, 1], got {args.tau}")
+    if not 0.0 <= args.gamma <= 1.0:
+        fail("gamma", f"must be in [0, 1], got {args.gamma}")
+    for name in ("actor_lr", "critic_lr", "max_grad_norm"):
+        if not getattr(args, name) > 0:
+            fail(name.replace("_", "-"), f"must be positive, got {getattr(args, name)}")
+    for name in ("exploration_noise", "exploration_noise_final", "exploration_noise_decay_steps", "policy_noise", "noise_clip"):
+        if hasattr(args, name) and getattr(args, name) < 0:
+            fail(name.replace("_", "-"), f"must be >= 0, got {getattr(args, name)}")
+    if args.env_id not in KNOWN_ENV_IDS:
+        fail("env-id", f"'{args.env_id}' is unknown; known ids: {', '.join(KNOWN_ENV_IDS)}")
+    if args.eval_only and not args.load:
+        fail("eval-only", "needs --load PATH")
+    if args.load and not os.path.isfile(args.load):
+        fail("load", f"'{args.load}' is not a file")
+# --- end shared ---
+
+
+# --- shared: env helpers ---
+# mpe2 tasks with continuous actions (SPEC section 1); the paper's two are the default ones.
+MPE2_ENV_IDS = (
+    "simple_speaker_listener_v4",
+    "simple_spread_v3",
+    "simple_v3",
+    "simple_reference_v3",
+    "simple_adversary_v3",
+    "simple_crypto_v3",
+    "simple_push_v3",
+    "simple_tag_v3",
+    "simple_world_comm_v3",
+)
+# Extra env ids live in their own module next to the script, imported only when asked for.
+EXTRA_ENV_MODULES = {"simple_spread_multigoal": "simple_spread_multigoal"}
+KNOWN_ENV_IDS = MPE2_ENV_IDS + tuple(EXTRA_ENV_MODULES)
+MAX_CYCLES = 25
+
+
+def make_env(env_id: str, render_mode=None):
+    """A PettingZoo parallel env with continuous actions and the 25-step limit (SPEC section 1)."""
+    if env_id in EXTRA_ENV_MODULES:
+        try:
+            module = importlib.import_module(EXTRA_ENV_MODULES[env_id])
+        except ModuleNotFoundError:
+            sys.exit(f"error: --env-id {env_id} needs {EXTRA_ENV_MODULES[env_id]}.py next to this script")
+    else:
+        module = importlib.import_module(f"mpe2.{env_id}")
+    return module.parallel_env(continuous_actions=True, max_cycles=MAX_CYCLES, render_mode=render_mode)
+
+
+def paper_return(env_id: str, team_return: float, n_agents: int, steps: int = MAX_CYCLES):
+    """The paper's (old OpenAI MPE) return scale, SPEC section 3; None where it is not defined."""
+    if env_id == "simple_spread_v3":
+        return 2.0 * team_return - n_agents * steps  # mpe2 reward = 0.5 global + 0.5 local; -1 self-collision
+    if env_id == "simple_speaker_listener_v4":
+        return team_return
+    return None
+
+
+class EnvSpec:
+    """Agent names, per-agent dims and the padded layout that the batched networks use."""
+
+    def __init__(self, env):
+        self.agents = list(env.possible_agents)
+        self.n = len(self.agents)
+        self.obs_dims = [int(np.prod(env.observation_space(a).shape)) for a in self.agents]
+        self.act_dims = [int(np.prod(env.action_space(a).shape)) for a in self.agents]
+        self.obs_pad, self.act_pad = max(self.obs_dims), max(self.act_dims)
+        self.act_low = [env.action_space(a).low.astype(np.float32) for a in self.agents]
+        self.act_high = [env.action_space(a).high.astype(np.float32) for a in self.agents]
+        # Positions of the true (unpadded) dims inside the flattened padded [n * pad] layout.
+        self.obs_idx = torch.tensor([i * self.obs_pad + k for i, d in enumerate(self.obs_dims) for k in range(d)])
+        self.act_idx = torch.tensor([i * self.act_pad + k for i, d in enumerate(self.act_dims) for k in range(d)])
+        self.homogeneous = len(set(self.obs_dims)) == 1 and len(set(self.act_dims)) == 1
+        self.critic_in = sum(self.obs_dims) + sum(self.act_dims)
+
+    def obs_array(self, obs: dict) -> np.ndarray:
+        """Observations dict -> zero-padded float32 array [n, obs_pad]."""
+        out = np.zeros((self.n, self.obs_pad), dtype=np.float32)
+        for i, a in enumerate(self.agents):
+            out[i, : self.obs_dims[i]] = obs[a]
+        return out
+
+    def env_actions(self, actions: np.ndarray) -> dict:
+        """[-1, 1] actions [n, act_pad] -> env actions `low + (a + 1) / 2 * (high - low)` (SPEC section 1)."""
+        return {
+            a: self.act_low[i] + (actions[i, : self.act_dims[i]] + 1.0) * 0.5 * (self.act_high[i] - self.act_low[i])
+            for i, a in enumerate(self.agents)
+        }
+
+
+def linear_schedule(start: float, end: float, duration: int, t: int) -> float:
+    """Linear noise decay of SPEC section 2; duration 0 keeps `start`."""
+    if duration <= 0:
+        return start
+    return start + min(t / duration, 1.0) * (end - start)
+# --- end shared ---
+
+
+# --- shared: networks ---
+class BatchedLinear(nn.Module):
+    """`n` independent linear layers in one: weight [n, in, out], input [n, B, in] (one baddbmm)."""
+
+    def __init__(self, n: int, in_features: int, out_features: int):
+        super().__init__()
+        self.weight = nn.Parameter(torch.zeros(n, in_features, out_features))
+        self.bias = nn.Parameter(torch.zeros(n, 1, out_features))
+
+    def init_(self, in_dims, out_dims, gain: float = 1.0):
+        """Orthogonal init of each member's true [in_i, out_i] block, zeros in the padding (SPEC section 2)."""
+        with torch.no_grad():
+            self.weight.zero_()
+            self.bias.zero_()
+            for i, (d_in, d_out) in enumerate(zip(in_dims, out_dims)):
+                w = torch.empty(d_out, d_in)  # nn.Linear's [out, in] layout, so the init matches it
+                nn.init.orthogonal_(w, gain)
+                self.weight[i, :d_in, :d_out] = w.T
+
+    def forward(self, x: torch.Tensor, members: int = None) -> torch.Tensor:
+        if members is None:
+            return torch.baddbmm(self.bias, x, self.weight)
+        return torch.baddbmm(self.bias[:members], x, self.weight[:members])
+
+
+class BatchedMLP(nn.Module):
+    """`n` separate 64-64 ReLU MLPs evaluated together; `tanh_out` for actors."""
+
+    def __init__(self, n, in_dims, out_dims, hidden=(64, 64), tanh_out=False):
+        super().__init__()
+        sizes = [max(in_dims)] + list(hidden) + [max(out_dims)]
+        self.layers = nn.ModuleList(BatchedLinear(n, a, b) for a, b in zip(sizes[:-1], sizes[1:]))
+        dims = [list(in_dims)] + [[h] * n for h in hidden] + [list(out_dims)]
+        for layer, d_in, d_out in zip(self.layers, dims[:-1], dims[1:]):
+            layer.init_(d_in, d_out)
+        self.tanh_out = tanh_out
+
+    def forward(self, x: torch.Tensor, members: int = None) -> torch.Tensor:
+        return self.forward_from_first(self.layers[0](x, members), members)
+
+    def forward_from_first(self, h: torch.Tensor, members: int = None) -> torch.Tensor:
+        """The rest of the network, given the first layer's pre-activation `h`."""
+        for layer in self.layers[1:]:
+            h = layer(torch.relu_(h), members)
+        return torch.tanh_(h) if self.tanh_out else h
+
+
+def clip_grad_norm_per_agent_(grads, max_norm: float, n_agents: int):
+    """torch.nn.utils.clip_grad_norm_ for every agent separately (SPEC section 2).
+
+    grads[k] has the members on dim 0; a network of 2n members (twin critics) is agent i = member i % n.
+    """
+    sq = torch.stack([g.pow(2).flatten(1).sum(1) for g in grads]).sum(0)  # [members]
+    per_agent = sq.view(-1, n_agents).sum(0).sqrt()
+    coef = (max_norm / (per_agent + 1e-6)).clamp_(max=1.0).repeat(sq.numel() // n_agents)
+    for g in grads:
+        g.mul_(coef.view(-1, *([1] * (g.dim() - 1))))
+
+
+def make_adam(params, lr):
+    try:
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    except (RuntimeError, TypeError):  # fused Adam is not built for every device
+        return torch.optim.Adam(params, lr=lr, foreach=True)
+
+
+@torch.no_grad()
+def soft_update_(target: nn.Module, source: nn.Module, tau: float):
+    torch._foreach_lerp_(list(target.parameters()), list(source.parameters()), tau)
+# --- end shared ---
+
+
+# --- shared: replay buffer ---
+class ReplayBuffer:
+    """Preallocated ring buffer; one row holds (obs, act, rew, next_obs, done) of all agents.
+
+    Obs and actions are stored zero-padded per agent ([n, pad]); actions in [-1, 1] (SPEC section 1).
+    A batch is one `index_select` of rows.
+    """
+
+    def __init__(self, capacity: int, spec: EnvSpec, device):
+        n = spec.n
+        sizes = {"obs": n * spec.obs_pad, "act": n * spec.act_pad, "rew": n, "next_obs": n * spec.obs_pad, "done": n}
+        self.slices, start = {}, 0
+        for key, size in sizes.items():
+            self.slices[key] = slice(start, start + size)
+            start += size
+        self.shapes = {"obs": (n, spec.obs_pad), "act": (n, spec.act_pad), "rew": (n,), "next_obs": (n, spec.obs_pad), "done": (n,)}
+        self.storage = torch.empty(capacity, start, device=device)  # rows past `size` are never read
+        self.row = np.zeros(start, dtype=np.float32)
+        self.capacity, self.device = capacity, device
+        self.pos, self.size = 0, 0
+
+    def add(self, obs, act, rew, next_obs, done) -> int:
+        """Store one transition; returns the slot it went to."""
+        for key, value in (("obs", obs), ("act", act), ("rew", rew), ("next_obs", next_obs), ("done", done)):
+            self.row[self.slices[key]] = np.asarray(value, dtype=np.float32).reshape(-1)
+        slot = self.pos
+        self.storage[slot].copy_(torch.from_numpy(self.row))
+        self.pos = (self.pos + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+        return slot
+
+    def get(self, idx: torch.Tensor) -> dict:
+        rows = self.storage.index_select(0, idx)
+        return {k: rows[:, s].view(len(idx), *self.shapes[k]) for k, s in self.slices.items()}
+
+    def sample(self, batch_size: int) -> dict:
+        return self.get(torch.randint(0, self.size, (batch_size,), device=self.device))
+# --- end shared ---
+
+
+# --- shared: evaluation ---
+def act_noiseless(actor, spec: EnvSpec, obs_np: np.ndarray, device) -> np.ndarray:
+    with torch.no_grad():
+        x = torch.from_numpy(obs_np).to(device).unsqueeze(1)  # [n, 1, obs_pad]
+        return actor(x).squeeze(1).cpu().numpy()
+
+
+def evaluate(actor, spec: EnvSpec, env, env_id: str, episodes: int, device) -> dict:
+    """Mean returns of `episodes` noiseless episodes: team, per agent and paper scale (SPEC section 3)."""
+    team, per_agent = [], []
+    for _ in range(episodes):
+        obs, _ = env.reset()
+        ret = np.zeros(spec.n)
+        steps = 0
+        while env.agents:
+            obs, rew, _, _, _ = env.step(spec.env_actions(act_noiseless(actor, spec, spec.obs_array(obs), device)))
+            ret += [rew[a] for a in spec.agents]
+            steps += 1
+        team.append(ret.sum())
+        per_agent.append(ret)
+    result = {"team_return": float(np.mean(team))}
+    paper = [paper_return(env_id, t, spec.n, steps) for t in team]
+    if paper[0] is not None:
+        result["paper_return"] = float(np.mean(paper))
+    for i, a in enumerate(spec.agents):
+        result[f"agent_{a}_return"] = float(np.mean([r[i] for r in per_agent]))
+    return result
+
+
+class EvalLog:
+    """`runs/<run_name>/eval.csv`, one row per evaluation (SPEC section 3); flushed every row."""
+
+    def __init__(self, path: str):
+        self.path, self.file, self.writer = path, None, None
+
+    def write(self, global_step: int, result: dict):
+        if self.writer is None:
+            self.file = open(self.path, "a", newline="")
+            self.writer = csv.DictWriter(self.file, fieldnames=["global_step"] + list(result))
+            if self.file.tell() == 0:
+                self.writer.writeheader()
+        self.writer.writerow({"global_step": global_step, **result})
+        self.file.flush()
+
+    def close(self):
+        if self.file is not None:
+            self.file.close()
+
+
+def save_model(path: str, actor, spec: EnvSpec, args):
+    torch.save(
+        {"script": os.path.basename(__file__), "env_id": args.env_id, "agents": spec.agents, "obs_dims": spec.obs_dims,
+         "act_dims": spec.act_dims, "actor": actor.state_dict(), "args": vars(args)},
+        path,
+    )
+
+
+def load_actor(path: str, spec: EnvSpec, env_id: str, device):
+    """Actors of a `--save-model` file, checked against the task; exits with a message on mismatch."""
+    try:
+        data = torch.load(path, map_location=device, weights_only=False)
+        assert isinstance(data, dict) and "actor" in data
+    except Exception as e:
+        sys.exit(f"error: --load {path}: not a model file of these scripts ({type(e).__name__})")
+    if data["env_id"] != env_id or data["agents"] != spec.agents or data["obs_dims"] != spec.obs_dims or data["act_dims"] != spec.act_dims:
+        sys.exit(f"error: --load {path} was trained on {data['env_id']} (agents {data['agents']}), not on {env_id}")
+    actor = BatchedMLP(spec.n, spec.obs_dims, spec.act_dims, tanh_out=True).to(device)
+    actor.load_state_dict(data["actor"])
+    return actor
+
+
+def install_sigterm_handler():
+    """SIGTERM stops like Ctrl-C, so logs are flushed and the model is saved."""
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, handler)
+# --- end shared ---
+
+
+def ddpg_target(rew, done, next_q, gamma: float):
+    """MADDPG target `y_i = r_i + gamma (1 - d) Q'_i(s', mu'_1(o'_1), .., mu'_n(o'_n))` (SPEC section 2)."""
+    return rew + gamma * (1.0 - done) * next_q
+
+
+class MADDPG:
+    """All agents' actors and centralised critics, batched over agents (SPEC section 2)."""
+
+    def __init__(self, spec: EnvSpec, args, device):
+        n = spec.n
+        self.spec, self.n, self.args, self.device = spec, n, args, device
+        self.actor = BatchedMLP(n, spec.obs_dims, spec.act_dims, tanh_out=True).to(device)
+        # Member i is agent i's critic; every critic sees all obs and actions.
+        self.qf = BatchedMLP(n, [spec.critic_in] * n, [1] * n).to(device)
+        self.target_actor = BatchedMLP(n, spec.obs_dims, spec.act_dims, tanh_out=True).to(device)
+        self.target_qf = BatchedMLP(n, [spec.critic_in] * n, [1] * n).to(device)
+        self.target_actor.load_state_dict(self.actor.state_dict())
+        self.target_qf.load_state_dict(self.qf.state_dict())
+        self.actor_params, self.qf_params = list(self.actor.parameters()), list(self.qf.parameters())
+        self.actor_optimizer = make_adam(self.actor_params, args.actor_lr)
+        self.qf_optimizer = make_adam(self.qf_params, args.critic_lr)
+        self.obs_idx, self.act_idx = spec.obs_idx.to(device), spec.act_idx.to(device)
+        # Row of the critic input that holds agent i's k-th action dim (padded dims: row 0, masked out).
+        act_start = sum(spec.obs_dims) + np.cumsum([0] + spec.act_dims[:-1])
+        rows = [[act_start[i] + k if k < d else 0 for k in range(spec.act_pad)] for i, d in enumerate(spec.act_dims)]
+        self.own_rows = torch.tensor(rows, device=device)
+        self.own_mask = (torch.arange(spec.act_pad, device=device) < torch.tensor(spec.act_dims, device=device)[:, None]).float()[..., None]
+        self.members = torch.arange(n, device=device)[:, None]
+
+
+    def joint(self, obs, act):
+        """Padded obs [..., n, obs_pad] and actions [..., n, act_pad] -> critic input [..., critic_in]."""
+        obs, act = obs.flatten(-2), act.flatten(-2)
+        if not self.spec.homogeneous:
+            obs, act = obs.index_select(-1, self.obs_idx), act.index_select(-1, self.act_idx)
+        return torch.cat([obs, act], dim=-1)
+
+    def update_critic(self, batch, weights=None):
+        """One critic step; returns per-critic losses [n] and per-agent |TD|, [n, B] (detached)."""
+        n, args = self.n, self.args
+        with torch.no_grad():
+            next_act = self.target_actor(batch["next_obs"].transpose(0, 1))  # [n, B, act_pad]; no smoothing
+            next_in = self.joint(batch["next_obs"], next_act.transpose(0, 1))
+            next_q = self.target_qf(next_in.expand(n, *next_in.shape)).squeeze(-1)  # [n, B]
+            y = ddpg_target(batch["rew"].T, batch["done"].T, next_q, args.gamma)
+        q = self.qf(self.joint(batch["obs"], batch["act"]).expand(n, -1, -1)).squeeze(-1)
+        td = q - y  # [n, B]
+        sq = td.square()
+        qf_loss = (sq if weights is None else sq * weights).mean(1)  # [n]
+        grads = torch.autograd.grad(qf_loss.sum(), self.qf_params)
+        clip_grad_norm_per_agent_(grads, args.max_grad_norm, n)
+        for p, g in zip(self.qf_params, grads):
+            p.grad = g
+        self.qf_optimizer.step()
+        return qf_loss.detach(), td.detach().abs()
+
+    def update_actor(self, batch):
+        """Actor loss i: `-Q_i(s, a_1, .., mu_i(o_i), .., a_n)`, others' actions from the batch (SPEC section 2)."""
+        n = self.n
+        pi = self.actor(batch["obs"].transpose(0, 1))  # [n, B, act_pad]
+        # Agent i's action enters Q_i's first layer linearly, so Q_i's layer-1 pre-activation is the
+        # batch input's plus (pi_i - a_i) @ (the rows of W1_i that read agent i's action): the same
+        # maths as rebuilding the joint input per agent, without n copies of it.
+        first = self.qf.layers[0]
+        x = self.joint(batch["obs"], batch["act"]).expand(n, -1, -1)
+        w_own = first.weight[self.members, self.own_rows] * self.own_mask  # [n, act_pad, H]
+        h = torch.baddbmm(first(x, members=n), pi - batch["act"].transpose(0, 1), w_own)
+        q1 = self.qf.forward_from_first(h, members=n)
+        actor_loss = -q1.mean(dim=(1, 2))  # [n]
+        grads = torch.autograd.grad(actor_loss.sum(), self.actor_params)
+        clip_grad_norm_per_agent_(grads, self.args.max_grad_norm, n)
+        for p, g in zip(self.actor_params, grads):
+            p.grad = g
+        self.actor_optimizer.step()
+        soft_update_(self.target_actor, self.actor, self.args.tau)
+        soft_update_(self.target_qf, self.qf, self.args.tau)
+        return actor_loss.detach()
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    check_args(args)
+    run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.set_num_threads(args.threads)
+    if args.cuda and not torch.cuda.is_available():
+        print("notice: --cuda asked for but no GPU is available; running on the CPU")
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+
+    # env setup; evaluation uses its own env and seed stream
+    env, eval_env = make_env(args.env_id), make_env(args.env_id)
+    spec = EnvSpec(env)
+    eval_env.reset(seed=args.seed + 100_000)
+
+    if args.eval_only:
+        actor = load_actor(args.load, spec, args.env_id, device)
+        result = evaluate(actor, spec, eval_env, args.env_id, args.eval_episodes, device)
+        print(f"{args.eval_episodes} episodes of {args.load}: " + ", ".join(f"{k}={v:.3f}" for k, v in result.items()))
+        sys.exit(0)
+
+    writer = SummaryWriter(f"runs/{run_name}")
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])),
+    )
+    eval_log = EvalLog(f"runs/{run_name}/eval.csv")
+    install_sigterm_handler()
+
+    agents = MADDPG(spec, args, device)
+    if args.load:
+        agents.actor.load_state_dict(load_actor(args.load, spec, args.env_id, device).state_dict())
+        agents.target_actor.load_state_dict(agents.actor.state_dict())
+    rb = ReplayBuffer(args.buffer_size, spec, device)
+    act_mask = torch.zeros(spec.n, spec.act_pad, device=device)  # zero noise on padded action dims
+    for i, d in enumerate(spec.act_dims):
+        act_mask[i, :d] = 1.0
+
+    start_time = time.time()
+    obs, _ = env.reset(seed=args.seed)
+    obs_np = spec.obs_array(obs)
+    ep_return, train_step, global_step = 0.0, 0, 0
+    learn_start_time, learn_start_step = None, 0
+    try:
+        for global_step in range(args.total_timesteps):
+            # every step acts with the policy plus Gaussian noise (paper Table 1, step 5)
+            sigma = linear_schedule(args.exploration_noise, args.exploration_noise_final, args.exploration_noise_decay_steps, global_step)
+            with torch.no_grad():
+                a = agents.actor(torch.from_numpy(obs_np).to(device).unsqueeze(1)).squeeze(1)
+                a = (a + torch.randn_like(a) * sigma * act_mask).clamp_(-1.0, 1.0)
+                actions = a.cpu().numpy()
+            next_obs, rewards, terminations, truncations, infos = env.step(spec.env_actions(actions))
+            next_obs_np = spec.obs_array(next_obs)
+            rew = [rewards[x] for x in spec.agents]
+            # a truncation (the 25-step limit) is not a termination: the target bootstraps (SPEC section 1)
+            rb.add(obs_np, actions, rew, next_obs_np, [terminations[x] for x in spec.agents])
+            ep_return += sum(rew)
+            obs_np = next_obs_np
+            if not env.agents:
+                writer.add_scalar("charts/episodic_return", ep_return, global_step)
+                obs, _ = env.reset()
+                obs_np, ep_return = spec.obs_array(obs), 0.0
+
+            if rb.size > args.learning_starts:
+                if train_step == 0:
+                    learn_start_time, learn_start_step = time.time(), global_step
+                batch = rb.sample(args.batch_size)
+                qf_loss, td_abs = agents.update_critic(batch)
+                train_step += 1
+                actor_loss = None
+                if train_step % args.policy_frequency == 0:
+                    actor_loss = agents.update_actor(batch)
+                if train_step % 100 == 0:  # the only host syncs of the update path
+                    n = spec.n
+                    for i in range(n):
+                        writer.add_scalar(f"losses/qf1_loss_agent{i}", qf_loss[i].item(), global_step)
+                        writer.add_scalar(f"losses/td_error_agent{i}", td_abs[i].mean().item(), global_step)
+                        if actor_loss is not None:
+                            writer.add_scalar(f"losses/actor_loss_agent{i}", actor_loss[i].item(), global_step)
+                    writer.add_scalar("losses/qf1_loss", qf_loss.mean().item(), global_step)
+                    writer.add_scalar("losses/td_error", td_abs.mean().item(), global_step)
+                    if actor_loss is not None:
+                        writer.add_scalar("losses/actor_loss", actor_loss.mean().item(), global_step)
+                    writer.add_scalar("charts/exploration_noise", sigma, global_step)
+                    if not torch.isfinite(qf_loss).all():
+                        sys.exit(f"error: non-finite critic loss at step {global_step}")
+
+            if (global_step + 1) % args.eval_every == 0:
+                result = evaluate(agents.actor, spec, eval_env, args.env_id, args.eval_episodes, device)
+                for k, v in result.items():
+                    writer.add_scalar(f"eval/{k}", v, global_step + 1)
+                eval_log.write(global_step + 1, result)
+                sps = int((global_step + 1) / (time.time() - start_time))
+                writer.add_scalar("charts/SPS", sps, global_step + 1)
+                eta = (args.total_timesteps - global_step - 1) / max(sps, 1)
+                paper = f" paper_return={result['paper_return']:.2f}" if "paper_return" in result else ""
+                print(f"step={global_step + 1} team_return={result['team_return']:.2f}{paper} SPS={sps} ETA={eta / 60:.1f}min", flush=True)
+        global_step += 1
+        elapsed = time.time() - start_time
+        learn_sps = (global_step - learn_start_step) / (time.time() - learn_start_time) if learn_start_time else float("nan")
+        print(f"done: {global_step} steps in {elapsed:.1f}s, SPS={global_step / elapsed:.1f}, SPS while learning={learn_sps:.1f}")
+    except KeyboardInterrupt:
+        print(f"interrupted at step {global_step}; logs flushed" + (", model saved" if args.save_model else ""))
+    finally:
+        if args.save_model:
+            model_path = f"runs/{run_name}/{args.exp_name}.cleanrl_model"
+            save_model(model_path, agents.actor, spec, args)
+            print(f"model saved to {model_path}")
+        eval_log.close()
+        writer.close()
+        env.close()
+        eval_env.close()

@@ -1,0 +1,39 @@
+"""One learning check per script: a short run beats the random policy on simple_speaker_listener_v4.
+
+Budget and margin were calibrated on seeds 1-5 (see README, "Tests"): 6000 steps, batch 128.
+"""
+import numpy as np
+import pytest
+from helpers import read_eval, run_dir, run_script
+
+import matd3
+
+ENV_ID = "simple_speaker_listener_v4"
+EPISODES = 20
+MARGIN = 15.0  # team-return points above the random policy; every calibration seed cleared it widely
+
+
+def random_policy_return(seed):
+    """Uniform random actions on the same evaluation env seed stream that the scripts use."""
+    env = matd3.make_env(ENV_ID)
+    spec = matd3.EnvSpec(env)
+    env.reset(seed=seed + 100_000)
+    rng = np.random.default_rng(seed)
+    returns = []
+    for _ in range(EPISODES):
+        env.reset()
+        ret = 0.0
+        while env.agents:
+            _, rew, _, _, _ = env.step(spec.env_actions(rng.uniform(-1, 1, (spec.n, spec.act_pad)).astype(np.float32)))
+            ret += sum(rew.values())
+        returns.append(ret)
+    return float(np.mean(returns))
+
+
+@pytest.mark.parametrize("script", ["maddpg.py", "matd3.py"])
+def test_short_run_beats_random_policy(script, tmp_path):
+    seed = 1
+    run_script(script, ["--env-id", ENV_ID, "--seed", str(seed), "--total-timesteps", "6000", "--batch-size", "128",
+                        "--eval-every", "6000", "--eval-episodes", str(EPISODES)], tmp_path)
+    trained = float(read_eval(run_dir(tmp_path))[-1]["team_return"])
+    assert trained > random_policy_return(seed) + MARGIN
