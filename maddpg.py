@@ -256,6 +256,13 @@ def make_adam(params, lr):
 @torch.no_grad()
 def soft_update_(target: nn.Module, source: nn.Module, tau: float):
     torch._foreach_lerp_(list(target.parameters()), list(source.parameters()), tau)
+
+
+def assert_finite(global_step: int, **losses):
+    """Stop training with a message naming the step and the loss when a loss is NaN or inf."""
+    for name, value in losses.items():
+        if not bool(torch.isfinite(value).all()):
+            sys.exit(f"error: non-finite {name} at step {global_step} ({value.tolist()}); training stopped")
 # --- end shared ---
 
 
@@ -417,14 +424,19 @@ class MADDPG:
             obs, act = obs.index_select(-1, self.obs_idx), act.index_select(-1, self.act_idx)
         return torch.cat([obs, act], dim=-1)
 
+    @torch.no_grad()
+    def td_target(self, batch):
+        """y [n, B] from the target actors (no smoothing) and target critics."""
+        n = self.n
+        next_act = self.target_actor(batch["next_obs"].transpose(0, 1))  # [n, B, act_pad]
+        next_in = self.joint(batch["next_obs"], next_act.transpose(0, 1))
+        next_q = self.target_qf(next_in.expand(n, *next_in.shape)).squeeze(-1)  # [n, B]
+        return ddpg_target(batch["rew"].T, batch["done"].T, next_q, self.args.gamma)
+
     def update_critic(self, batch, weights=None):
-        """One critic step; returns per-critic losses [n] and per-agent |TD|, [n, B] (detached)."""
+        """One critic step (critic loss `mean(w (y - Q)^2)`); returns per-critic losses [n] and |y - Q| [n, B]."""
         n, args = self.n, self.args
-        with torch.no_grad():
-            next_act = self.target_actor(batch["next_obs"].transpose(0, 1))  # [n, B, act_pad]; no smoothing
-            next_in = self.joint(batch["next_obs"], next_act.transpose(0, 1))
-            next_q = self.target_qf(next_in.expand(n, *next_in.shape)).squeeze(-1)  # [n, B]
-            y = ddpg_target(batch["rew"].T, batch["done"].T, next_q, args.gamma)
+        y = self.td_target(batch)  # [n, B]
         q = self.qf(self.joint(batch["obs"], batch["act"]).expand(n, -1, -1)).squeeze(-1)
         td = q - y  # [n, B]
         sq = td.square()
@@ -531,10 +543,12 @@ if __name__ == "__main__":
                     learn_start_time, learn_start_step = time.time(), global_step
                 batch = rb.sample(args.batch_size)
                 qf_loss, td_abs = agents.update_critic(batch)
+                assert_finite(global_step, critic_loss=qf_loss)
                 train_step += 1
                 actor_loss = None
                 if train_step % args.policy_frequency == 0:
                     actor_loss = agents.update_actor(batch)
+                    assert_finite(global_step, actor_loss=actor_loss)
                 if train_step % 100 == 0:  # the only host syncs of the update path
                     n = spec.n
                     for i in range(n):
@@ -547,8 +561,6 @@ if __name__ == "__main__":
                     if actor_loss is not None:
                         writer.add_scalar("losses/actor_loss", actor_loss.mean().item(), global_step)
                     writer.add_scalar("charts/exploration_noise", sigma, global_step)
-                    if not torch.isfinite(qf_loss).all():
-                        sys.exit(f"error: non-finite critic loss at step {global_step}")
 
             if (global_step + 1) % args.eval_every == 0:
                 result = evaluate(agents.actor, spec, eval_env, args.env_id, args.eval_episodes, device)

@@ -260,6 +260,13 @@ def make_adam(params, lr):
 @torch.no_grad()
 def soft_update_(target: nn.Module, source: nn.Module, tau: float):
     torch._foreach_lerp_(list(target.parameters()), list(source.parameters()), tau)
+
+
+def assert_finite(global_step: int, **losses):
+    """Stop training with a message naming the step and the loss when a loss is NaN or inf."""
+    for name, value in losses.items():
+        if not bool(torch.isfinite(value).all()):
+            sys.exit(f"error: non-finite {name} at step {global_step} ({value.tolist()}); training stopped")
 # --- end shared ---
 
 
@@ -384,6 +391,7 @@ def install_sigterm_handler():
 # --- end shared ---
 
 
+# --- shared: matd3 learner ---
 def td3_target(rew, done, next_q1, next_q2, gamma: float):
     """Clipped double-Q target `y_i = r_i + gamma (1 - d) min(Q1'_i, Q2'_i)` (SPEC section 2)."""
     return rew + gamma * (1.0 - done) * torch.min(next_q1, next_q2)
@@ -426,15 +434,26 @@ class MATD3:
             obs, act = obs.index_select(-1, self.obs_idx), act.index_select(-1, self.act_idx)
         return torch.cat([obs, act], dim=-1)
 
-    def update_critic(self, batch, weights=None):
-        """One critic step; returns per-critic losses [2n] and per-agent |TD| of Q1, [n, B] (detached)."""
+    @torch.no_grad()
+    def td_target(self, batch):
+        """y [n, B] from the target actors (smoothed) and the twin target critics."""
         n, args = self.n, self.args
-        with torch.no_grad():
-            next_act = self.target_actor(batch["next_obs"].transpose(0, 1))  # [n, B, act_pad]
-            next_act = smoothed_target_actions(next_act, args.policy_noise, args.noise_clip)
-            next_in = self.joint(batch["next_obs"], next_act.transpose(0, 1))
-            next_q = self.target_qf(next_in.expand(2 * n, *next_in.shape)).squeeze(-1)  # [2n, B]
-            y = td3_target(batch["rew"].T, batch["done"].T, next_q[:n], next_q[n:], args.gamma)  # [n, B]
+        next_act = self.target_actor(batch["next_obs"].transpose(0, 1))  # [n, B, act_pad]
+        next_act = smoothed_target_actions(next_act, args.policy_noise, args.noise_clip)
+        next_in = self.joint(batch["next_obs"], next_act.transpose(0, 1))
+        next_q = self.target_qf(next_in.expand(2 * n, *next_in.shape)).squeeze(-1)  # [2n, B]
+        return td3_target(batch["rew"].T, batch["done"].T, next_q[:n], next_q[n:], args.gamma)
+
+    @torch.no_grad()
+    def td_errors(self, batch):
+        """|y_i - Q1_i| [n, B] under the current networks, without a gradient step."""
+        q1 = self.qf(self.joint(batch["obs"], batch["act"]).expand(self.n, -1, -1), members=self.n).squeeze(-1)
+        return (q1 - self.td_target(batch)).abs()
+
+    def update_critic(self, batch, weights=None):
+        """One critic step (critic loss `mean(w (y - Q)^2)`); returns per-critic losses [2n] and |y - Q1| [n, B]."""
+        n, args = self.n, self.args
+        y = self.td_target(batch)  # [n, B]
         q = self.qf(self.joint(batch["obs"], batch["act"]).expand(2 * n, -1, -1)).squeeze(-1)
         td = q - y.repeat(2, 1)  # [2n, B]
         sq = td.square()
@@ -467,6 +486,7 @@ class MATD3:
         soft_update_(self.target_actor, self.actor, self.args.tau)
         soft_update_(self.target_qf, self.qf, self.args.tau)
         return actor_loss.detach()
+# --- end shared ---
 
 
 if __name__ == "__main__":
@@ -541,10 +561,12 @@ if __name__ == "__main__":
                     learn_start_time, learn_start_step = time.time(), global_step
                 batch = rb.sample(args.batch_size)
                 qf_loss, td_abs = agents.update_critic(batch)
+                assert_finite(global_step, critic_loss=qf_loss)
                 train_step += 1
                 actor_loss = None
                 if train_step % args.policy_frequency == 0:
                     actor_loss = agents.update_actor(batch)
+                    assert_finite(global_step, actor_loss=actor_loss)
                 if train_step % 100 == 0:  # the only host syncs of the update path
                     n = spec.n
                     for i in range(n):
@@ -559,8 +581,6 @@ if __name__ == "__main__":
                     if actor_loss is not None:
                         writer.add_scalar("losses/actor_loss", actor_loss.mean().item(), global_step)
                     writer.add_scalar("charts/exploration_noise", sigma, global_step)
-                    if not torch.isfinite(qf_loss).all():
-                        sys.exit(f"error: non-finite critic loss at step {global_step}")
 
             if (global_step + 1) % args.eval_every == 0:
                 result = evaluate(agents.actor, spec, eval_env, args.env_id, args.eval_episodes, device)

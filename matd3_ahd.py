@@ -1,0 +1,933 @@
+# MATD3_AHD (Wang et al., 2025): MATD3 plus AEP (adaptive exploration noise), HSP (clustered
+# prioritised replay) and DDU (dynamic actor-update delay), each behind its own flag, CleanRL style.
+# Reading of every open detail: SPEC.md sections 1-6 (Wang et al. 2025, Electronics 14(21):4181).
+# The three mechanisms read the same TD error, from the same critic update (the paper's co-evolution loop).
+# Blocks between "# --- shared: NAME ---" and "# --- end shared ---" are repeated verbatim in
+# maddpg.py and matd3.py (tests/test_shared_blocks.py keeps the copies identical).
+import csv
+import importlib
+import os
+import random
+import signal
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn as nn
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+
+
+@dataclass
+class Args:
+    exp_name: str = ""
+    """the name of this experiment (default: from the mechanism flags: matd3_ahd, matd3_aep, matd3_hsp_ddu, ...)"""
+    seed: int = 1
+    """seed of the experiment"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = False
+    """if toggled, use CUDA when available (64-64 MLPs are usually fastest on the CPU)"""
+    threads: int = 1
+    """number of torch CPU threads"""
+    save_model: bool = False
+    """whether to save the actors to `runs/{run_name}/{exp_name}.cleanrl_model`"""
+    eval_only: bool = False
+    """evaluate the actors of `--load` for `--eval-episodes` episodes and exit"""
+    load: str = ""
+    """path of a `.cleanrl_model` file written by `--save-model`"""
+
+    # Algorithm specific arguments (SPEC section 2, paper Table 5)
+    env_id: str = "simple_spread_v3"
+    """the id of the environment (an mpe2 task or `simple_spread_multigoal`)"""
+    total_timesteps: int = 500_000
+    """total env steps (one step = all agents act once)"""
+    buffer_size: int = 1_000_000
+    """the replay memory buffer size"""
+    batch_size: int = 1024
+    """the batch size of samples from the replay memory"""
+    learning_starts: int = 1024
+    """first update once the buffer holds more than this many transitions"""
+    actor_lr: float = 5e-4
+    """the learning rate of the actors' Adam"""
+    critic_lr: float = 5e-4
+    """the learning rate of the critics' Adam"""
+    gamma: float = 0.95
+    """the discount factor gamma"""
+    tau: float = 0.01
+    """target smoothing coefficient"""
+    max_grad_norm: float = 10.0
+    """gradient norm clip, per agent, for actors and critics"""
+    exploration_noise: float = 0.2
+    """initial std of the Gaussian exploration noise (in the [-1, 1] action space)"""
+    exploration_noise_final: float = 0.05
+    """exploration noise std at the end of the linear decay"""
+    exploration_noise_decay_steps: int = 300_000
+    """env steps of the linear decay; 0 keeps the noise fixed"""
+    policy_noise: float = 0.2
+    """std of the target policy smoothing noise"""
+    noise_clip: float = 0.5
+    """clip of the target policy smoothing noise"""
+    policy_frequency: int = 2
+    """actors and targets update every `policy_frequency` critic updates"""
+    eval_every: int = 1000
+    """evaluate the noiseless policy every this many env steps"""
+    eval_episodes: int = 5
+    """episodes per evaluation"""
+
+    # AEP: adaptive exploration policy (SPEC section 4, Eq. 6-7)
+    aep: bool = True
+    """adapt each agent's exploration noise std to its TD error (replaces the linear noise decay)"""
+    aep_window: int = 100
+    """K: the number of previous TD errors behind the threshold"""
+    aep_m: float = 1.0
+    """m: threshold s_t = mean + m * std of the window"""
+    aep_eta_up: float = 1 + 1e-5
+    """growth factor of sigma when the TD error exceeds the threshold"""
+    aep_eta_down: float = 1 - 1e-5
+    """decay factor of sigma otherwise"""
+    aep_sigma_max: float = 0.2
+    """upper bound of sigma, and its initial value"""
+    aep_sigma_min: float = 0.05
+    """lower bound of sigma"""
+    # HSP: hierarchical sampling policy (SPEC section 5, Eq. 8-12)
+    hsp: bool = True
+    """sample replay by k-means cluster priority (uniform inside a cluster) with IS weights"""
+    hsp_clusters: int = 8
+    """K: number of clusters"""
+    hsp_kmeans_iters: int = 10
+    """Lloyd iterations of each refit"""
+    hsp_fit_samples: int = 50_000
+    """stored transitions subsampled for each refit"""
+    hsp_refit_every: int = 10_000
+    """env steps between refits, from learning start on"""
+    hsp_phi: float = 0.4
+    """phi: importance-sampling exponent"""
+    # DDU: dynamic delayed update (SPEC section 6, Eq. 13)
+    ddu: bool = True
+    """adapt the actor/target update interval (1-4) to the TD-error trend (replaces --policy-frequency)"""
+    ddu_alpha: float = 0.01
+    """EWMA factor of td_fast (td_slow uses alpha / 10)"""
+    ddu_period: int = 100
+    """training steps between interval changes"""
+    ddu_band: float = 0.05
+    """rho = td_fast / td_slow within 1 +- band counts as stable"""
+    ddu_low: float = 0.5
+    """stable and td_fast <= low * peak(td_slow): shorten the interval"""
+
+
+# --- shared: validation ---
+def check_args(args) -> None:
+    """Exit with a one-line message naming the flag on a bad value (never a traceback)."""
+
+    def fail(flag, why):
+        sys.exit(f"error: --{flag} {why}")
+
+    for name in ("total_timesteps", "buffer_size", "batch_size", "eval_every", "eval_episodes", "threads"):
+        if getattr(args, name) <= 0:
+            fail(name.replace("_", "-"), f"must be positive, got {getattr(args, name)}")
+    if getattr(args, "policy_frequency", 1) <= 0:
+        fail("policy-frequency", f"must be positive, got {args.policy_frequency}")
+    if args.learning_starts < 0:
+        fail("learning-starts", f"must be >= 0, got {args.learning_starts}")
+    if args.batch_size > args.buffer_size:
+        fail("batch-size", f"({args.batch_size}) must not exceed --buffer-size ({args.buffer_size})")
+    if not 0.0 < args.tau <= 1.0:
+        fail("tau", f"must be in (0, 1], got {args.tau}")
+    if not 0.0 <= args.gamma <= 1.0:
+        fail("gamma", f"must be in [0, 1], got {args.gamma}")
+    for name in ("actor_lr", "critic_lr", "max_grad_norm"):
+        if not getattr(args, name) > 0:
+            fail(name.replace("_", "-"), f"must be positive, got {getattr(args, name)}")
+    for name in ("exploration_noise", "exploration_noise_final", "exploration_noise_decay_steps", "policy_noise", "noise_clip"):
+        if hasattr(args, name) and getattr(args, name) < 0:
+            fail(name.replace("_", "-"), f"must be >= 0, got {getattr(args, name)}")
+    if args.env_id not in KNOWN_ENV_IDS:
+        fail("env-id", f"'{args.env_id}' is unknown; known ids: {', '.join(KNOWN_ENV_IDS)}")
+    if args.eval_only and not args.load:
+        fail("eval-only", "needs --load PATH")
+    if args.load and not os.path.isfile(args.load):
+        fail("load", f"'{args.load}' is not a file")
+# --- end shared ---
+
+
+def check_mechanism_args(args) -> None:
+    """The mechanism flags of SPEC sections 4-6; one-line message naming the flag."""
+
+    def fail(flag, why):
+        sys.exit(f"error: --{flag} {why}")
+
+    if args.aep_window < 2:
+        fail("aep-window", f"must be at least 2, got {args.aep_window}")
+    if not 0 < args.aep_sigma_min <= args.aep_sigma_max:
+        fail("aep-sigma-min", f"({args.aep_sigma_min}) must be positive and not above --aep-sigma-max ({args.aep_sigma_max})")
+    if args.aep_eta_up < 1 or not 0 < args.aep_eta_down <= 1:
+        fail("aep-eta-up" if args.aep_eta_up < 1 else "aep-eta-down", "must be >= 1 (up) and in (0, 1] (down)")
+    if not 1 <= args.hsp_clusters <= args.buffer_size:
+        fail("hsp-clusters", f"must be in [1, --buffer-size], got {args.hsp_clusters}")
+    for name in ("hsp_kmeans_iters", "hsp_fit_samples", "hsp_refit_every", "ddu_period"):
+        if getattr(args, name) <= 0:
+            fail(name.replace("_", "-"), f"must be positive, got {getattr(args, name)}")
+    if args.hsp_phi < 0:
+        fail("hsp-phi", f"must be >= 0, got {args.hsp_phi}")
+    if not 0 < args.ddu_alpha < 1:
+        fail("ddu-alpha", f"must be in (0, 1), got {args.ddu_alpha}")
+    if args.ddu_band < 0 or args.ddu_low < 0:
+        fail("ddu-band" if args.ddu_band < 0 else "ddu-low", "must be >= 0")
+
+
+def default_exp_name(args) -> str:
+    """matd3_ahd with all three mechanisms, else matd3_ plus the ones that are on (matd3_none: none)."""
+    on = [name for name in ("aep", "hsp", "ddu") if getattr(args, name)]
+    return "matd3_ahd" if len(on) == 3 else "matd3_" + ("_".join(on) or "none")
+
+
+# --- shared: env helpers ---
+# mpe2 tasks with continuous actions (SPEC section 1); the paper's two are the default ones.
+MPE2_ENV_IDS = (
+    "simple_speaker_listener_v4",
+    "simple_spread_v3",
+    "simple_v3",
+    "simple_reference_v3",
+    "simple_adversary_v3",
+    "simple_crypto_v3",
+    "simple_push_v3",
+    "simple_tag_v3",
+    "simple_world_comm_v3",
+)
+# Extra env ids live in their own module next to the script, imported only when asked for.
+EXTRA_ENV_MODULES = {"simple_spread_multigoal": "simple_spread_multigoal"}
+KNOWN_ENV_IDS = MPE2_ENV_IDS + tuple(EXTRA_ENV_MODULES)
+MAX_CYCLES = 25
+
+
+def make_env(env_id: str, render_mode=None):
+    """A PettingZoo parallel env with continuous actions and the 25-step limit (SPEC section 1)."""
+    if env_id in EXTRA_ENV_MODULES:
+        try:
+            module = importlib.import_module(EXTRA_ENV_MODULES[env_id])
+        except ModuleNotFoundError:
+            sys.exit(f"error: --env-id {env_id} needs {EXTRA_ENV_MODULES[env_id]}.py next to this script")
+    else:
+        module = importlib.import_module(f"mpe2.{env_id}")
+    return module.parallel_env(continuous_actions=True, max_cycles=MAX_CYCLES, render_mode=render_mode)
+
+
+def paper_return(env_id: str, team_return: float, n_agents: int, steps: int = MAX_CYCLES):
+    """The paper's (old OpenAI MPE) return scale, SPEC section 3; None where it is not defined."""
+    if env_id == "simple_spread_v3":
+        return 2.0 * team_return - n_agents * steps  # mpe2 reward = 0.5 global + 0.5 local; -1 self-collision
+    if env_id == "simple_speaker_listener_v4":
+        return team_return
+    return None
+
+
+class EnvSpec:
+    """Agent names, per-agent dims and the padded layout that the batched networks use."""
+
+    def __init__(self, env):
+        self.agents = list(env.possible_agents)
+        self.n = len(self.agents)
+        self.obs_dims = [int(np.prod(env.observation_space(a).shape)) for a in self.agents]
+        self.act_dims = [int(np.prod(env.action_space(a).shape)) for a in self.agents]
+        self.obs_pad, self.act_pad = max(self.obs_dims), max(self.act_dims)
+        self.act_low = [env.action_space(a).low.astype(np.float32) for a in self.agents]
+        self.act_high = [env.action_space(a).high.astype(np.float32) for a in self.agents]
+        # Positions of the true (unpadded) dims inside the flattened padded [n * pad] layout.
+        self.obs_idx = torch.tensor([i * self.obs_pad + k for i, d in enumerate(self.obs_dims) for k in range(d)])
+        self.act_idx = torch.tensor([i * self.act_pad + k for i, d in enumerate(self.act_dims) for k in range(d)])
+        self.homogeneous = len(set(self.obs_dims)) == 1 and len(set(self.act_dims)) == 1
+        self.critic_in = sum(self.obs_dims) + sum(self.act_dims)
+
+    def obs_array(self, obs: dict) -> np.ndarray:
+        """Observations dict -> zero-padded float32 array [n, obs_pad]."""
+        out = np.zeros((self.n, self.obs_pad), dtype=np.float32)
+        for i, a in enumerate(self.agents):
+            out[i, : self.obs_dims[i]] = obs[a]
+        return out
+
+    def env_actions(self, actions: np.ndarray) -> dict:
+        """[-1, 1] actions [n, act_pad] -> env actions `low + (a + 1) / 2 * (high - low)` (SPEC section 1)."""
+        return {
+            a: self.act_low[i] + (actions[i, : self.act_dims[i]] + 1.0) * 0.5 * (self.act_high[i] - self.act_low[i])
+            for i, a in enumerate(self.agents)
+        }
+
+
+def linear_schedule(start: float, end: float, duration: int, t: int) -> float:
+    """Linear noise decay of SPEC section 2; duration 0 keeps `start`."""
+    if duration <= 0:
+        return start
+    return start + min(t / duration, 1.0) * (end - start)
+# --- end shared ---
+
+
+# --- shared: networks ---
+class BatchedLinear(nn.Module):
+    """`n` independent linear layers in one: weight [n, in, out], input [n, B, in] (one baddbmm)."""
+
+    def __init__(self, n: int, in_features: int, out_features: int):
+        super().__init__()
+        self.weight = nn.Parameter(torch.zeros(n, in_features, out_features))
+        self.bias = nn.Parameter(torch.zeros(n, 1, out_features))
+
+    def init_(self, in_dims, out_dims, gain: float = 1.0):
+        """Orthogonal init of each member's true [in_i, out_i] block, zeros in the padding (SPEC section 2)."""
+        with torch.no_grad():
+            self.weight.zero_()
+            self.bias.zero_()
+            for i, (d_in, d_out) in enumerate(zip(in_dims, out_dims)):
+                w = torch.empty(d_out, d_in)  # nn.Linear's [out, in] layout, so the init matches it
+                nn.init.orthogonal_(w, gain)
+                self.weight[i, :d_in, :d_out] = w.T
+
+    def forward(self, x: torch.Tensor, members: int = None) -> torch.Tensor:
+        if members is None:
+            return torch.baddbmm(self.bias, x, self.weight)
+        return torch.baddbmm(self.bias[:members], x, self.weight[:members])
+
+
+class BatchedMLP(nn.Module):
+    """`n` separate 64-64 ReLU MLPs evaluated together; `tanh_out` for actors."""
+
+    def __init__(self, n, in_dims, out_dims, hidden=(64, 64), tanh_out=False):
+        super().__init__()
+        sizes = [max(in_dims)] + list(hidden) + [max(out_dims)]
+        self.layers = nn.ModuleList(BatchedLinear(n, a, b) for a, b in zip(sizes[:-1], sizes[1:]))
+        dims = [list(in_dims)] + [[h] * n for h in hidden] + [list(out_dims)]
+        for layer, d_in, d_out in zip(self.layers, dims[:-1], dims[1:]):
+            layer.init_(d_in, d_out)
+        self.tanh_out = tanh_out
+
+    def forward(self, x: torch.Tensor, members: int = None) -> torch.Tensor:
+        return self.forward_from_first(self.layers[0](x, members), members)
+
+    def forward_from_first(self, h: torch.Tensor, members: int = None) -> torch.Tensor:
+        """The rest of the network, given the first layer's pre-activation `h`."""
+        for layer in self.layers[1:]:
+            h = layer(torch.relu_(h), members)
+        return torch.tanh_(h) if self.tanh_out else h
+
+
+def clip_grad_norm_per_agent_(grads, max_norm: float, n_agents: int):
+    """torch.nn.utils.clip_grad_norm_ for every agent separately (SPEC section 2).
+
+    grads[k] has the members on dim 0; a network of 2n members (twin critics) is agent i = member i % n.
+    """
+    sq = torch.stack([g.pow(2).flatten(1).sum(1) for g in grads]).sum(0)  # [members]
+    per_agent = sq.view(-1, n_agents).sum(0).sqrt()
+    coef = (max_norm / (per_agent + 1e-6)).clamp_(max=1.0).repeat(sq.numel() // n_agents)
+    for g in grads:
+        g.mul_(coef.view(-1, *([1] * (g.dim() - 1))))
+
+
+def make_adam(params, lr):
+    try:
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    except (RuntimeError, TypeError):  # fused Adam is not built for every device
+        return torch.optim.Adam(params, lr=lr, foreach=True)
+
+
+@torch.no_grad()
+def soft_update_(target: nn.Module, source: nn.Module, tau: float):
+    torch._foreach_lerp_(list(target.parameters()), list(source.parameters()), tau)
+
+
+def assert_finite(global_step: int, **losses):
+    """Stop training with a message naming the step and the loss when a loss is NaN or inf."""
+    for name, value in losses.items():
+        if not bool(torch.isfinite(value).all()):
+            sys.exit(f"error: non-finite {name} at step {global_step} ({value.tolist()}); training stopped")
+# --- end shared ---
+
+
+# --- shared: replay buffer ---
+class ReplayBuffer:
+    """Preallocated ring buffer; one row holds (obs, act, rew, next_obs, done) of all agents.
+
+    Obs and actions are stored zero-padded per agent ([n, pad]); actions in [-1, 1] (SPEC section 1).
+    A batch is one `index_select` of rows.
+    """
+
+    def __init__(self, capacity: int, spec: EnvSpec, device):
+        n = spec.n
+        sizes = {"obs": n * spec.obs_pad, "act": n * spec.act_pad, "rew": n, "next_obs": n * spec.obs_pad, "done": n}
+        self.slices, start = {}, 0
+        for key, size in sizes.items():
+            self.slices[key] = slice(start, start + size)
+            start += size
+        self.shapes = {"obs": (n, spec.obs_pad), "act": (n, spec.act_pad), "rew": (n,), "next_obs": (n, spec.obs_pad), "done": (n,)}
+        self.storage = torch.empty(capacity, start, device=device)  # rows past `size` are never read
+        self.row = np.zeros(start, dtype=np.float32)
+        self.capacity, self.device = capacity, device
+        self.pos, self.size = 0, 0
+
+    def add(self, obs, act, rew, next_obs, done) -> int:
+        """Store one transition; returns the slot it went to."""
+        for key, value in (("obs", obs), ("act", act), ("rew", rew), ("next_obs", next_obs), ("done", done)):
+            self.row[self.slices[key]] = np.asarray(value, dtype=np.float32).reshape(-1)
+        slot = self.pos
+        self.storage[slot].copy_(torch.from_numpy(self.row))
+        self.pos = (self.pos + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+        return slot
+
+    def get(self, idx: torch.Tensor) -> dict:
+        rows = self.storage.index_select(0, idx)
+        return {k: rows[:, s].view(len(idx), *self.shapes[k]) for k, s in self.slices.items()}
+
+    def sample(self, batch_size: int) -> dict:
+        return self.get(torch.randint(0, self.size, (batch_size,), device=self.device))
+# --- end shared ---
+
+
+# --- shared: aep ---
+class AdaptiveExploration:
+    """AEP (Section 3.1, SPEC section 4): one Gaussian noise std per agent, driven by its TD error.
+
+    Keeps each agent's previous `window` TD errors; once they fill the window, every step compares
+    delta_t with the threshold s_t of the window (taken before delta_t is pushed) and nudges sigma.
+    Everything stays on the device: no host sync per step.
+    """
+
+    def __init__(self, n_agents, window, m, eta_up, eta_down, sigma_min, sigma_max, device):
+        self.window, self.m = window, m
+        self.eta_up, self.eta_down, self.sigma_min, self.sigma_max = eta_up, eta_down, sigma_min, sigma_max
+        self.sigma = torch.full((n_agents,), sigma_max, device=device)  # sigma_0 = sigma_max
+        self.threshold = torch.full((n_agents,), float("nan"), device=device)
+        self.history = torch.zeros(window, n_agents, device=device)
+        self.count = 0  # TD errors seen so far
+
+    def update(self, delta: torch.Tensor) -> torch.Tensor:
+        """delta: [n_agents] mean |y_i - Q1_i| of this step's batch; returns the new sigma [n_agents]."""
+        if self.count >= self.window:
+            self.threshold = aep_threshold(self.history, self.m)
+            self.sigma = aep_sigma(self.sigma, delta, self.threshold, self.eta_up, self.eta_down, self.sigma_min, self.sigma_max)
+        self.history[self.count % self.window] = delta
+        self.count += 1
+        return self.sigma
+
+
+def aep_threshold(history: torch.Tensor, m: float) -> torch.Tensor:
+    """Eq. 6: s_t = mean + m * std of the last K TD errors, per agent (population std: a window, not a sample)."""
+    return history.mean(0) + m * history.std(0, correction=0)
+
+
+def aep_sigma(sigma, delta, threshold, eta_up, eta_down, sigma_min, sigma_max):
+    """Eq. 7: grow sigma by eta_up (capped at sigma_max) where delta_t > s_t, else shrink by eta_down (floored)."""
+    return torch.where(delta > threshold, (sigma * eta_up).clamp(max=sigma_max), (sigma * eta_down).clamp(min=sigma_min))
+# --- end shared ---
+
+
+def hsp_cluster_probs(sums: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Eq. 8-9: priority(C_k) = mean member priority, P(C_k) = priority(C_k) / sum_j priority(C_j); empty: 0."""
+    priority = np.divide(sums, counts, out=np.zeros_like(sums, dtype=np.float64), where=counts > 0)
+    return priority / priority.sum()
+
+
+def hsp_is_weights(p_cluster: np.ndarray, cluster_size: np.ndarray, n_stored: int, phi: float) -> np.ndarray:
+    """Eq. 10-12: P(t_i) = P(C_k) / |C_k| (uniform inside a cluster), w_i = (N P(t_i))^-phi, w_i /= max w."""
+    w = (n_stored * p_cluster / cluster_size) ** -phi
+    return w / w.max()
+
+
+def kmeans(x: torch.Tensor, k: int, iters: int, rng: np.random.Generator) -> torch.Tensor:
+    """k-means++ seeding then `iters` Lloyd iterations on the rows of x; returns centroids [k, D].
+
+    With fewer distinct points than k, the extra centroids repeat a point (their clusters stay empty).
+    """
+    centroids = x[int(rng.integers(len(x)))].unsqueeze(0)
+    d2 = torch.cdist(x, centroids).squeeze(1).square()
+    for _ in range(1, k):
+        p = d2.double().numpy()
+        p = p / p.sum() if p.sum() > 0 else None  # D^2 weighting; uniform if every point is a centroid
+        nxt = x[int(rng.choice(len(x), p=p))].unsqueeze(0)
+        centroids = torch.cat([centroids, nxt])
+        d2 = torch.minimum(d2, torch.cdist(x, nxt).squeeze(1).square())
+    for _ in range(iters):
+        labels = torch.cdist(x, centroids).argmin(1)
+        counts = torch.bincount(labels, minlength=k)
+        sums = torch.zeros_like(centroids).index_add_(0, labels, x)
+        filled = counts > 0  # an emptied cluster keeps its centroid
+        centroids[filled] = sums[filled] / counts[filled].unsqueeze(1)
+    return centroids
+
+
+class ClusteredReplayBuffer(ReplayBuffer):
+    """HSP (Section 3.2, SPEC section 5): replay sampled by cluster priority, uniform inside a cluster.
+
+    Bookkeeping lives on the host in numpy: each slot's cluster and priority, each cluster's member
+    list (`members[k, :counts[k]]`, swap-remove on overwrite) and priority sum (float64). Sampling
+    and priority updates touch only the batch's slots: O(batch), never O(buffer).
+    """
+
+    def __init__(self, capacity, spec, device, n_clusters, phi, kmeans_iters, fit_samples, seed):
+        super().__init__(capacity, spec, device)
+        self.k, self.phi, self.kmeans_iters, self.fit_samples = n_clusters, phi, kmeans_iters, fit_samples
+        self.rng = np.random.default_rng(seed)
+        self.cluster = np.zeros(capacity, dtype=np.int64)
+        self.priority = np.zeros(capacity, dtype=np.float64)
+        self.where = np.zeros(capacity, dtype=np.int64)  # position of a slot in its cluster's member list
+        self.members = np.zeros((n_clusters, capacity), dtype=np.int64)
+        self.counts = np.zeros(n_clusters, dtype=np.int64)
+        self.sums = np.zeros(n_clusters, dtype=np.float64)
+        self.centroids = None  # [k, D] in standardised feature space; None before the first fit
+        self.feat_mean = self.feat_std = None
+        self.feat_idx = torch.cat([  # columns of a storage row that make the feature: obs, joint action, rewards
+            spec.obs_idx + self.slices["obs"].start, spec.act_idx + self.slices["act"].start,
+            torch.arange(self.slices["rew"].start, self.slices["rew"].stop)]).to(device)
+
+    def features(self, rows: torch.Tensor) -> torch.Tensor:
+        """concat(all obs, joint action, all rewards) of storage rows, standardised (SPEC section 5)."""
+        return (rows.index_select(1, self.feat_idx) - self.feat_mean) / self.feat_std
+
+    def nearest(self, rows: torch.Tensor) -> np.ndarray:
+        if self.centroids is None:
+            return np.zeros(len(rows), dtype=np.int64)  # cluster 0 before the first fit
+        return torch.cdist(self.features(rows), self.centroids).argmin(1).cpu().numpy()
+
+    def _remove(self, slot):
+        c, pos = self.cluster[slot], self.where[slot]
+        last = self.members[c, self.counts[c] - 1]
+        self.members[c, pos], self.where[last] = last, pos
+        self.counts[c] -= 1
+        self.sums[c] -= self.priority[slot]
+
+    def _append(self, slot, c, priority):
+        self.members[c, self.counts[c]], self.where[slot] = slot, self.counts[c]
+        self.counts[c] += 1
+        self.sums[c] += priority
+        self.cluster[slot], self.priority[slot] = c, priority
+
+    def add_prioritized(self, obs, act, rew, next_obs, done, td_error_fn) -> int:
+        """Store a transition with priority |delta| + 1e-6 from `td_error_fn(batch of this slot)` (Table 2, steps 7-8)."""
+        overwrite = self.size == self.capacity
+        slot = self.add(obs, act, rew, next_obs, done)
+        if overwrite:
+            self._remove(slot)
+        idx = torch.tensor([slot], device=self.device)
+        priority = float(td_error_fn(self.get(idx))) + 1e-6
+        self._append(slot, int(self.nearest(self.storage[idx])[0]), priority)
+        return slot
+
+    def sample_prioritized(self, batch_size: int):
+        """Cluster by P(C_k), then a uniform member; returns (slots, IS weights [B])."""
+        p = hsp_cluster_probs(self.sums, self.counts)
+        ks = self.rng.choice(self.k, size=batch_size, p=p)
+        pos = (self.rng.random(batch_size) * self.counts[ks]).astype(np.int64)
+        slots = self.members[ks, pos]
+        w = hsp_is_weights(p[ks], self.counts[ks], self.size, self.phi)
+        return torch.from_numpy(slots).to(self.device), torch.from_numpy(w).float().to(self.device)
+
+    def update_priorities(self, slots: torch.Tensor, td: torch.Tensor):
+        """New |delta| + 1e-6 for sampled slots; a slot drawn twice is counted once (its first draw)."""
+        slots, first = np.unique(slots.cpu().numpy(), return_index=True)
+        new = td.detach().cpu().double().numpy()[first] + 1e-6
+        np.add.at(self.sums, self.cluster[slots], new - self.priority[slots])
+        self.priority[slots] = new
+
+    def refit(self):
+        """Standardise, k-means++ and Lloyd on a subsample, then reassign every stored slot."""
+        n = self.size
+        stats = torch.zeros(2, len(self.feat_idx), dtype=torch.float64, device=self.device)
+        for start in range(0, n, 100_000):  # chunks: no copy of the whole buffer's features
+            f = self.storage[start : min(n, start + 100_000)].index_select(1, self.feat_idx).double()
+            stats[0] += f.sum(0)
+            stats[1] += f.square().sum(0)
+        mean = stats[0] / n
+        std = (stats[1] / n - mean.square()).clamp(min=0).sqrt()
+        self.feat_mean, self.feat_std = mean.float(), std.float().clamp(min=1e-6)
+        fit = torch.from_numpy(self.rng.choice(n, size=min(n, self.fit_samples), replace=False)).to(self.device)
+        self.centroids = kmeans(self.features(self.storage.index_select(0, fit)).cpu(), self.k, self.kmeans_iters, self.rng).to(self.device)
+        labels = np.concatenate([self.nearest(self.storage[s : min(n, s + 100_000)]) for s in range(0, n, 100_000)])
+        order = np.argsort(labels, kind="stable")
+        self.counts = np.bincount(labels, minlength=self.k).astype(np.int64)
+        self.sums = np.bincount(labels, weights=self.priority[:n], minlength=self.k)
+        starts = np.concatenate([[0], np.cumsum(self.counts)[:-1]])
+        for c in range(self.k):
+            self.members[c, : self.counts[c]] = order[starts[c] : starts[c] + self.counts[c]]
+        self.where[order] = np.arange(n) - starts[labels[order]]
+        self.cluster[:n] = labels
+
+    def cluster_priorities(self) -> np.ndarray:
+        return np.divide(self.sums, self.counts, out=np.zeros(self.k), where=self.counts > 0)
+
+
+def ddu_rule(interval: int, td_fast: float, td_slow: float, td_peak: float, band: float, low: float) -> int:
+    """Table 3 (SPEC section 6): the actor interval after one period, from rho = td_fast / td_slow."""
+    rho = td_fast / td_slow
+    if rho > 1 + band:  # rising or fluctuating: exploration phase, delay the actors more
+        return min(interval + 1, 4)
+    if rho < 1 - band:  # gradually decreasing: convergence phase
+        return 2
+    return max(interval - 1, 1) if td_fast <= low * td_peak else 2  # stable: low -> stabilisation phase
+
+
+class DynamicDelay:
+    """DDU (Section 3.3, SPEC section 6): EWMA of the TD error sets the actor/target update interval.
+
+    The EWMAs stay on the device; the host reads them once per `period` training steps.
+    """
+
+    def __init__(self, alpha, period, band, low, interval=2):
+        self.alpha, self.period, self.band, self.low = alpha, period, band, low
+        self.interval = interval
+        self.td_fast = self.td_slow = self.td_peak = None
+        self.steps = 0
+
+    def update(self, td: torch.Tensor) -> int:
+        """td: this step's TD_t (mean over agents of delta_i); returns the interval I."""
+        if self.td_fast is None:  # both EWMAs start at the first TD_t
+            self.td_fast, self.td_slow, self.td_peak = td.clone(), td.clone(), td.clone()
+        else:
+            self.td_fast = self.alpha * td + (1 - self.alpha) * self.td_fast  # Eq. 13
+            self.td_slow = self.alpha / 10 * td + (1 - self.alpha / 10) * self.td_slow  # slow reference
+            self.td_peak = torch.maximum(self.td_peak, self.td_slow)
+        self.steps += 1
+        if self.steps % self.period == 0:
+            self.interval = ddu_rule(self.interval, float(self.td_fast), float(self.td_slow), float(self.td_peak), self.band, self.low)
+        return self.interval
+
+
+# --- shared: evaluation ---
+def act_noiseless(actor, spec: EnvSpec, obs_np: np.ndarray, device) -> np.ndarray:
+    with torch.no_grad():
+        x = torch.from_numpy(obs_np).to(device).unsqueeze(1)  # [n, 1, obs_pad]
+        return actor(x).squeeze(1).cpu().numpy()
+
+
+def evaluate(actor, spec: EnvSpec, env, env_id: str, episodes: int, device) -> dict:
+    """Mean returns of `episodes` noiseless episodes: team, per agent and paper scale (SPEC section 3)."""
+    team, per_agent = [], []
+    for _ in range(episodes):
+        obs, _ = env.reset()
+        ret = np.zeros(spec.n)
+        steps = 0
+        while env.agents:
+            obs, rew, _, _, _ = env.step(spec.env_actions(act_noiseless(actor, spec, spec.obs_array(obs), device)))
+            ret += [rew[a] for a in spec.agents]
+            steps += 1
+        team.append(ret.sum())
+        per_agent.append(ret)
+    result = {"team_return": float(np.mean(team))}
+    paper = [paper_return(env_id, t, spec.n, steps) for t in team]
+    if paper[0] is not None:
+        result["paper_return"] = float(np.mean(paper))
+    for i, a in enumerate(spec.agents):
+        result[f"agent_{a}_return"] = float(np.mean([r[i] for r in per_agent]))
+    return result
+
+
+class EvalLog:
+    """`runs/<run_name>/eval.csv`, one row per evaluation (SPEC section 3); flushed every row."""
+
+    def __init__(self, path: str):
+        self.path, self.file, self.writer = path, None, None
+
+    def write(self, global_step: int, result: dict):
+        if self.writer is None:
+            self.file = open(self.path, "a", newline="")
+            self.writer = csv.DictWriter(self.file, fieldnames=["global_step"] + list(result))
+            if self.file.tell() == 0:
+                self.writer.writeheader()
+        self.writer.writerow({"global_step": global_step, **result})
+        self.file.flush()
+
+    def close(self):
+        if self.file is not None:
+            self.file.close()
+
+
+def save_model(path: str, actor, spec: EnvSpec, args):
+    torch.save(
+        {"script": os.path.basename(__file__), "env_id": args.env_id, "agents": spec.agents, "obs_dims": spec.obs_dims,
+         "act_dims": spec.act_dims, "actor": actor.state_dict(), "args": vars(args)},
+        path,
+    )
+
+
+def load_actor(path: str, spec: EnvSpec, env_id: str, device):
+    """Actors of a `--save-model` file, checked against the task; exits with a message on mismatch."""
+    try:
+        data = torch.load(path, map_location=device, weights_only=False)
+        assert isinstance(data, dict) and "actor" in data
+    except Exception as e:
+        sys.exit(f"error: --load {path}: not a model file of these scripts ({type(e).__name__})")
+    if data["env_id"] != env_id or data["agents"] != spec.agents or data["obs_dims"] != spec.obs_dims or data["act_dims"] != spec.act_dims:
+        sys.exit(f"error: --load {path} was trained on {data['env_id']} (agents {data['agents']}), not on {env_id}")
+    actor = BatchedMLP(spec.n, spec.obs_dims, spec.act_dims, tanh_out=True).to(device)
+    actor.load_state_dict(data["actor"])
+    return actor
+
+
+def install_sigterm_handler():
+    """SIGTERM stops like Ctrl-C, so logs are flushed and the model is saved."""
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, handler)
+# --- end shared ---
+
+
+# --- shared: matd3 learner ---
+def td3_target(rew, done, next_q1, next_q2, gamma: float):
+    """Clipped double-Q target `y_i = r_i + gamma (1 - d) min(Q1'_i, Q2'_i)` (SPEC section 2)."""
+    return rew + gamma * (1.0 - done) * torch.min(next_q1, next_q2)
+
+
+def smoothed_target_actions(target_actions, policy_noise: float, noise_clip: float):
+    """Target policy smoothing: `clip(mu'(o') + clip(N(0, policy_noise), -c, c), -1, 1)` (SPEC section 2)."""
+    noise = (torch.randn_like(target_actions) * policy_noise).clamp_(-noise_clip, noise_clip)
+    return (target_actions + noise).clamp_(-1.0, 1.0)
+
+
+class MATD3:
+    """All agents' actors and twin centralised critics, batched over agents (SPEC section 2)."""
+
+    def __init__(self, spec: EnvSpec, args, device):
+        n = spec.n
+        self.spec, self.n, self.args, self.device = spec, n, args, device
+        self.actor = BatchedMLP(n, spec.obs_dims, spec.act_dims, tanh_out=True).to(device)
+        # Members 0..n-1 are Q1 of each agent, n..2n-1 their Q2; every critic sees all obs and actions.
+        self.qf = BatchedMLP(2 * n, [spec.critic_in] * 2 * n, [1] * 2 * n).to(device)
+        self.target_actor = BatchedMLP(n, spec.obs_dims, spec.act_dims, tanh_out=True).to(device)
+        self.target_qf = BatchedMLP(2 * n, [spec.critic_in] * 2 * n, [1] * 2 * n).to(device)
+        self.target_actor.load_state_dict(self.actor.state_dict())
+        self.target_qf.load_state_dict(self.qf.state_dict())
+        self.actor_params, self.qf_params = list(self.actor.parameters()), list(self.qf.parameters())
+        self.actor_optimizer = make_adam(self.actor_params, args.actor_lr)
+        self.qf_optimizer = make_adam(self.qf_params, args.critic_lr)
+        self.obs_idx, self.act_idx = spec.obs_idx.to(device), spec.act_idx.to(device)
+        # Row of the critic input that holds agent i's k-th action dim (padded dims: row 0, masked out).
+        act_start = sum(spec.obs_dims) + np.cumsum([0] + spec.act_dims[:-1])
+        rows = [[act_start[i] + k if k < d else 0 for k in range(spec.act_pad)] for i, d in enumerate(spec.act_dims)]
+        self.own_rows = torch.tensor(rows, device=device)
+        self.own_mask = (torch.arange(spec.act_pad, device=device) < torch.tensor(spec.act_dims, device=device)[:, None]).float()[..., None]
+        self.members = torch.arange(n, device=device)[:, None]
+
+    def joint(self, obs, act):
+        """Padded obs [..., n, obs_pad] and actions [..., n, act_pad] -> critic input [..., critic_in]."""
+        obs, act = obs.flatten(-2), act.flatten(-2)
+        if not self.spec.homogeneous:
+            obs, act = obs.index_select(-1, self.obs_idx), act.index_select(-1, self.act_idx)
+        return torch.cat([obs, act], dim=-1)
+
+    @torch.no_grad()
+    def td_target(self, batch):
+        """y [n, B] from the target actors (smoothed) and the twin target critics."""
+        n, args = self.n, self.args
+        next_act = self.target_actor(batch["next_obs"].transpose(0, 1))  # [n, B, act_pad]
+        next_act = smoothed_target_actions(next_act, args.policy_noise, args.noise_clip)
+        next_in = self.joint(batch["next_obs"], next_act.transpose(0, 1))
+        next_q = self.target_qf(next_in.expand(2 * n, *next_in.shape)).squeeze(-1)  # [2n, B]
+        return td3_target(batch["rew"].T, batch["done"].T, next_q[:n], next_q[n:], args.gamma)
+
+    @torch.no_grad()
+    def td_errors(self, batch):
+        """|y_i - Q1_i| [n, B] under the current networks, without a gradient step."""
+        q1 = self.qf(self.joint(batch["obs"], batch["act"]).expand(self.n, -1, -1), members=self.n).squeeze(-1)
+        return (q1 - self.td_target(batch)).abs()
+
+    def update_critic(self, batch, weights=None):
+        """One critic step (critic loss `mean(w (y - Q)^2)`); returns per-critic losses [2n] and |y - Q1| [n, B]."""
+        n, args = self.n, self.args
+        y = self.td_target(batch)  # [n, B]
+        q = self.qf(self.joint(batch["obs"], batch["act"]).expand(2 * n, -1, -1)).squeeze(-1)
+        td = q - y.repeat(2, 1)  # [2n, B]
+        sq = td.square()
+        qf_loss = (sq if weights is None else sq * weights).mean(1)  # [2n]
+        grads = torch.autograd.grad(qf_loss.sum(), self.qf_params)
+        clip_grad_norm_per_agent_(grads, args.max_grad_norm, n)
+        for p, g in zip(self.qf_params, grads):
+            p.grad = g
+        self.qf_optimizer.step()
+        return qf_loss.detach(), td[:n].detach().abs()
+
+    def update_actor(self, batch):
+        """Actor loss i: `-Q1_i(s, a_1, .., mu_i(o_i), .., a_n)`, others' actions from the batch (SPEC section 2)."""
+        n = self.n
+        pi = self.actor(batch["obs"].transpose(0, 1))  # [n, B, act_pad]
+        # Agent i's action enters Q1_i's first layer linearly, so Q1_i's layer-1 pre-activation is the
+        # batch input's plus (pi_i - a_i) @ (the rows of W1_i that read agent i's action): the same
+        # maths as rebuilding the joint input per agent, without n copies of it.
+        first = self.qf.layers[0]
+        x = self.joint(batch["obs"], batch["act"]).expand(n, -1, -1)
+        w_own = first.weight[self.members, self.own_rows] * self.own_mask  # [n, act_pad, H]
+        h = torch.baddbmm(first(x, members=n), pi - batch["act"].transpose(0, 1), w_own)
+        q1 = self.qf.forward_from_first(h, members=n)
+        actor_loss = -q1.mean(dim=(1, 2))  # [n]
+        grads = torch.autograd.grad(actor_loss.sum(), self.actor_params)
+        clip_grad_norm_per_agent_(grads, self.args.max_grad_norm, n)
+        for p, g in zip(self.actor_params, grads):
+            p.grad = g
+        self.actor_optimizer.step()
+        soft_update_(self.target_actor, self.actor, self.args.tau)
+        soft_update_(self.target_qf, self.qf, self.args.tau)
+        return actor_loss.detach()
+# --- end shared ---
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    check_args(args)
+    check_mechanism_args(args)
+    args.exp_name = args.exp_name or default_exp_name(args)
+    run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.set_num_threads(args.threads)
+    if args.cuda and not torch.cuda.is_available():
+        print("notice: --cuda asked for but no GPU is available; running on the CPU")
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+
+    # env setup; evaluation uses its own env and seed stream
+    env, eval_env = make_env(args.env_id), make_env(args.env_id)
+    spec = EnvSpec(env)
+    eval_env.reset(seed=args.seed + 100_000)
+
+    if args.eval_only:
+        actor = load_actor(args.load, spec, args.env_id, device)
+        result = evaluate(actor, spec, eval_env, args.env_id, args.eval_episodes, device)
+        print(f"{args.eval_episodes} episodes of {args.load}: " + ", ".join(f"{k}={v:.3f}" for k, v in result.items()))
+        sys.exit(0)
+
+    writer = SummaryWriter(f"runs/{run_name}")
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])),
+    )
+    eval_log = EvalLog(f"runs/{run_name}/eval.csv")
+    install_sigterm_handler()
+
+    agents = MATD3(spec, args, device)
+    if args.load:
+        agents.actor.load_state_dict(load_actor(args.load, spec, args.env_id, device).state_dict())
+        agents.target_actor.load_state_dict(agents.actor.state_dict())
+    if args.hsp:
+        rb = ClusteredReplayBuffer(args.buffer_size, spec, device, args.hsp_clusters, args.hsp_phi,
+                                   args.hsp_kmeans_iters, args.hsp_fit_samples, args.seed)
+    else:
+        rb = ReplayBuffer(args.buffer_size, spec, device)
+    aep = AdaptiveExploration(spec.n, args.aep_window, args.aep_m, args.aep_eta_up, args.aep_eta_down,
+                              args.aep_sigma_min, args.aep_sigma_max, device) if args.aep else None
+    ddu = DynamicDelay(args.ddu_alpha, args.ddu_period, args.ddu_band, args.ddu_low) if args.ddu else None
+    interval = ddu.interval if ddu else args.policy_frequency
+    act_mask = torch.zeros(spec.n, spec.act_pad, device=device)  # zero noise on padded action dims
+    for i, d in enumerate(spec.act_dims):
+        act_mask[i, :d] = 1.0
+
+    start_time = time.time()
+    obs, _ = env.reset(seed=args.seed)
+    obs_np = spec.obs_array(obs)
+    ep_return, train_step, global_step = 0.0, 0, 0
+    learn_start_time, learn_start_step = None, 0
+    try:
+        for global_step in range(args.total_timesteps):
+            # every step acts with the policy plus Gaussian noise (paper Table 1, step 5)
+            if aep:  # AEP replaces the linear schedule: one std per agent
+                sigma = aep.sigma.unsqueeze(1)
+            else:
+                sigma = linear_schedule(args.exploration_noise, args.exploration_noise_final, args.exploration_noise_decay_steps, global_step)
+            with torch.no_grad():
+                a = agents.actor(torch.from_numpy(obs_np).to(device).unsqueeze(1)).squeeze(1)
+                a = (a + torch.randn_like(a) * sigma * act_mask).clamp_(-1.0, 1.0)
+                actions = a.cpu().numpy()
+            next_obs, rewards, terminations, truncations, infos = env.step(spec.env_actions(actions))
+            next_obs_np = spec.obs_array(next_obs)
+            rew = [rewards[x] for x in spec.agents]
+            # a truncation (the 25-step limit) is not a termination: the target bootstraps (SPEC section 1)
+            done = [terminations[x] for x in spec.agents]
+            if args.hsp:  # stored with its TD error under the current networks as priority (Table 2, steps 7-8)
+                rb.add_prioritized(obs_np, actions, rew, next_obs_np, done, lambda b: agents.td_errors(b).mean())
+            else:
+                rb.add(obs_np, actions, rew, next_obs_np, done)
+            ep_return += sum(rew)
+            obs_np = next_obs_np
+            if not env.agents:
+                writer.add_scalar("charts/episodic_return", ep_return, global_step)
+                obs, _ = env.reset()
+                obs_np, ep_return = spec.obs_array(obs), 0.0
+
+            if rb.size > args.learning_starts:
+                if train_step == 0:
+                    learn_start_time, learn_start_step = time.time(), global_step
+                if args.hsp:
+                    if train_step % args.hsp_refit_every == 0:  # at learning start, then every refit-every steps
+                        rb.refit()
+                    idx, weights = rb.sample_prioritized(args.batch_size)
+                    batch = rb.get(idx)
+                else:
+                    batch, weights = rb.sample(args.batch_size), None
+                qf_loss, td_abs = agents.update_critic(batch, weights)
+                assert_finite(global_step, critic_loss=qf_loss)  # before any mechanism reads the TD error
+                train_step += 1
+                # one TD error, three readers: delta_i (AEP), per-transition |delta| (HSP), TD_t (DDU)
+                delta = td_abs.mean(1)  # [n]
+                if aep:
+                    aep.update(delta)
+                if args.hsp:
+                    rb.update_priorities(idx, td_abs.mean(0))
+                if ddu:
+                    interval = ddu.update(delta.mean())
+                actor_loss = None
+                if train_step % interval == 0:  # the paper's "t mod I_t = 0"
+                    actor_loss = agents.update_actor(batch)
+                    assert_finite(global_step, actor_loss=actor_loss)
+                if train_step % 100 == 0:  # the only host syncs of the update path
+                    n = spec.n
+                    for i in range(n):
+                        writer.add_scalar(f"losses/qf1_loss_agent{i}", qf_loss[i].item(), global_step)
+                        writer.add_scalar(f"losses/qf2_loss_agent{i}", qf_loss[n + i].item(), global_step)
+                        writer.add_scalar(f"losses/td_error_agent{i}", td_abs[i].mean().item(), global_step)
+                        if actor_loss is not None:
+                            writer.add_scalar(f"losses/actor_loss_agent{i}", actor_loss[i].item(), global_step)
+                    writer.add_scalar("losses/qf1_loss", qf_loss[:n].mean().item(), global_step)
+                    writer.add_scalar("losses/qf2_loss", qf_loss[n:].mean().item(), global_step)
+                    writer.add_scalar("losses/td_error", td_abs.mean().item(), global_step)
+                    if actor_loss is not None:
+                        writer.add_scalar("losses/actor_loss", actor_loss.mean().item(), global_step)
+                    writer.add_scalar("charts/exploration_noise", aep.sigma.mean().item() if aep else sigma, global_step)
+                    if aep:
+                        for i in range(n):
+                            writer.add_scalar(f"aep/noise_std_agent{i}", aep.sigma[i].item(), global_step)
+                            writer.add_scalar(f"aep/threshold_agent{i}", aep.threshold[i].item(), global_step)
+                    if args.hsp:
+                        for k, (p, size) in enumerate(zip(rb.cluster_priorities(), rb.counts)):
+                            writer.add_scalar(f"hsp/priority_cluster{k}", p, global_step)
+                            writer.add_scalar(f"hsp/size_cluster{k}", size, global_step)
+                        writer.add_scalar("hsp/is_weight_mean", weights.mean().item(), global_step)
+                    if ddu:
+                        writer.add_scalar("ddu/actor_interval", interval, global_step)
+                        writer.add_scalar("ddu/td_ewma", ddu.td_fast.item(), global_step)
+
+            if (global_step + 1) % args.eval_every == 0:
+                result = evaluate(agents.actor, spec, eval_env, args.env_id, args.eval_episodes, device)
+                for k, v in result.items():
+                    writer.add_scalar(f"eval/{k}", v, global_step + 1)
+                eval_log.write(global_step + 1, result)
+                sps = int((global_step + 1) / (time.time() - start_time))
+                writer.add_scalar("charts/SPS", sps, global_step + 1)
+                eta = (args.total_timesteps - global_step - 1) / max(sps, 1)
+                paper = f" paper_return={result['paper_return']:.2f}" if "paper_return" in result else ""
+                print(f"step={global_step + 1} team_return={result['team_return']:.2f}{paper} SPS={sps} ETA={eta / 60:.1f}min", flush=True)
+        global_step += 1
+        elapsed = time.time() - start_time
+        learn_sps = (global_step - learn_start_step) / (time.time() - learn_start_time) if learn_start_time else float("nan")
+        print(f"done: {global_step} steps in {elapsed:.1f}s, SPS={global_step / elapsed:.1f}, SPS while learning={learn_sps:.1f}")
+    except KeyboardInterrupt:
+        print(f"interrupted at step {global_step}; logs flushed" + (", model saved" if args.save_model else ""))
+    finally:
+        if args.save_model:
+            model_path = f"runs/{run_name}/{args.exp_name}.cleanrl_model"
+            save_model(model_path, agents.actor, spec, args)
+            print(f"model saved to {model_path}")
+        eval_log.close()
+        writer.close()
+        env.close()
+        eval_env.close()
