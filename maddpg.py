@@ -20,8 +20,8 @@ from torch.utils.tensorboard import SummaryWriter
 
 @dataclass
 class Args:
-    exp_name: str = os.path.basename(__file__)[: -len(".py")]
-    """the name of this experiment"""
+    exp_name: str = ""
+    """the name of this experiment (default: maddpg, or maddpg_aep with --aep)"""
     seed: int = 1
     """seed of the experiment"""
     torch_deterministic: bool = True
@@ -70,6 +70,22 @@ class Args:
     """evaluate the noiseless policy every this many env steps"""
     eval_episodes: int = 5
     """episodes per evaluation"""
+
+    # AEP: adaptive exploration policy (SPEC section 4, Eq. 6-7): the paper's MADDPG_AEP
+    aep: bool = False
+    """adapt each agent's exploration noise std to its TD error (replaces the linear noise decay)"""
+    aep_window: int = 100
+    """K: the number of previous TD errors behind the threshold"""
+    aep_m: float = 1.0
+    """m: threshold s_t = mean + m * std of the window"""
+    aep_eta_up: float = 1 + 1e-5
+    """growth factor of sigma when the TD error exceeds the threshold"""
+    aep_eta_down: float = 1 - 1e-5
+    """decay factor of sigma otherwise"""
+    aep_sigma_max: float = 0.2
+    """upper bound of sigma, and its initial value"""
+    aep_sigma_min: float = 0.05
+    """lower bound of sigma"""
 
 
 # --- shared: validation ---
@@ -306,6 +322,56 @@ class ReplayBuffer:
 # --- end shared ---
 
 
+# --- shared: aep ---
+def check_aep_args(args) -> None:
+    """The AEP flags of SPEC section 4; one-line message naming the flag."""
+    if args.aep_window < 2:
+        sys.exit(f"error: --aep-window must be at least 2, got {args.aep_window}")
+    if not 0 < args.aep_sigma_min <= args.aep_sigma_max:
+        sys.exit(f"error: --aep-sigma-min ({args.aep_sigma_min}) must be positive and not above --aep-sigma-max ({args.aep_sigma_max})")
+    if args.aep_eta_up < 1:
+        sys.exit(f"error: --aep-eta-up must be >= 1, got {args.aep_eta_up}")
+    if not 0 < args.aep_eta_down <= 1:
+        sys.exit(f"error: --aep-eta-down must be in (0, 1], got {args.aep_eta_down}")
+
+
+class AdaptiveExploration:
+    """AEP (Section 3.1, SPEC section 4): one Gaussian noise std per agent, driven by its TD error.
+
+    Keeps each agent's previous `window` TD errors; once they fill the window, every step compares
+    delta_t with the threshold s_t of the window (taken before delta_t is pushed) and nudges sigma.
+    Everything stays on the device: no host sync per step.
+    """
+
+    def __init__(self, n_agents, window, m, eta_up, eta_down, sigma_min, sigma_max, device):
+        self.window, self.m = window, m
+        self.eta_up, self.eta_down, self.sigma_min, self.sigma_max = eta_up, eta_down, sigma_min, sigma_max
+        self.sigma = torch.full((n_agents,), sigma_max, device=device)  # sigma_0 = sigma_max
+        self.threshold = torch.full((n_agents,), float("nan"), device=device)
+        self.history = torch.zeros(window, n_agents, device=device)
+        self.count = 0  # TD errors seen so far
+
+    def update(self, delta: torch.Tensor) -> torch.Tensor:
+        """delta: [n_agents] mean |y_i - Q1_i| of this step's batch; returns the new sigma [n_agents]."""
+        if self.count >= self.window:
+            self.threshold = aep_threshold(self.history, self.m)
+            self.sigma = aep_sigma(self.sigma, delta, self.threshold, self.eta_up, self.eta_down, self.sigma_min, self.sigma_max)
+        self.history[self.count % self.window] = delta
+        self.count += 1
+        return self.sigma
+
+
+def aep_threshold(history: torch.Tensor, m: float) -> torch.Tensor:
+    """Eq. 6: s_t = mean + m * std of the last K TD errors, per agent (population std: a window, not a sample)."""
+    return history.mean(0) + m * history.std(0, correction=0)
+
+
+def aep_sigma(sigma, delta, threshold, eta_up, eta_down, sigma_min, sigma_max):
+    """Eq. 7: grow sigma by eta_up (capped at sigma_max) where delta_t > s_t, else shrink by eta_down (floored)."""
+    return torch.where(delta > threshold, (sigma * eta_up).clamp(max=sigma_max), (sigma * eta_down).clamp(min=sigma_min))
+# --- end shared ---
+
+
 # --- shared: evaluation ---
 def act_noiseless(actor, spec: EnvSpec, obs_np: np.ndarray, device) -> np.ndarray:
     with torch.no_grad():
@@ -474,6 +540,8 @@ class MADDPG:
 if __name__ == "__main__":
     args = tyro.cli(Args)
     check_args(args)
+    check_aep_args(args)
+    args.exp_name = args.exp_name or ("maddpg_aep" if args.aep else "maddpg")
     run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
 
     random.seed(args.seed)
@@ -509,6 +577,8 @@ if __name__ == "__main__":
         agents.actor.load_state_dict(load_actor(args.load, spec, args.env_id, device).state_dict())
         agents.target_actor.load_state_dict(agents.actor.state_dict())
     rb = ReplayBuffer(args.buffer_size, spec, device)
+    aep = AdaptiveExploration(spec.n, args.aep_window, args.aep_m, args.aep_eta_up, args.aep_eta_down,
+                              args.aep_sigma_min, args.aep_sigma_max, device) if args.aep else None
     act_mask = torch.zeros(spec.n, spec.act_pad, device=device)  # zero noise on padded action dims
     for i, d in enumerate(spec.act_dims):
         act_mask[i, :d] = 1.0
@@ -521,7 +591,10 @@ if __name__ == "__main__":
     try:
         for global_step in range(args.total_timesteps):
             # every step acts with the policy plus Gaussian noise (paper Table 1, step 5)
-            sigma = linear_schedule(args.exploration_noise, args.exploration_noise_final, args.exploration_noise_decay_steps, global_step)
+            if aep:  # AEP replaces the linear schedule: one std per agent
+                sigma = aep.sigma.unsqueeze(1)
+            else:
+                sigma = linear_schedule(args.exploration_noise, args.exploration_noise_final, args.exploration_noise_decay_steps, global_step)
             with torch.no_grad():
                 a = agents.actor(torch.from_numpy(obs_np).to(device).unsqueeze(1)).squeeze(1)
                 a = (a + torch.randn_like(a) * sigma * act_mask).clamp_(-1.0, 1.0)
@@ -543,8 +616,10 @@ if __name__ == "__main__":
                     learn_start_time, learn_start_step = time.time(), global_step
                 batch = rb.sample(args.batch_size)
                 qf_loss, td_abs = agents.update_critic(batch)
-                assert_finite(global_step, critic_loss=qf_loss)
+                assert_finite(global_step, critic_loss=qf_loss)  # before AEP reads the TD error
                 train_step += 1
+                if aep:
+                    aep.update(td_abs.mean(1))  # delta_i: mean over the batch of |y_i - Q_i|
                 actor_loss = None
                 if train_step % args.policy_frequency == 0:
                     actor_loss = agents.update_actor(batch)
@@ -560,7 +635,11 @@ if __name__ == "__main__":
                     writer.add_scalar("losses/td_error", td_abs.mean().item(), global_step)
                     if actor_loss is not None:
                         writer.add_scalar("losses/actor_loss", actor_loss.mean().item(), global_step)
-                    writer.add_scalar("charts/exploration_noise", sigma, global_step)
+                    writer.add_scalar("charts/exploration_noise", aep.sigma.mean().item() if aep else sigma, global_step)
+                    if aep:
+                        for i in range(n):
+                            writer.add_scalar(f"aep/noise_std_agent{i}", aep.sigma[i].item(), global_step)
+                            writer.add_scalar(f"aep/threshold_agent{i}", aep.threshold[i].item(), global_step)
 
             if (global_step + 1) % args.eval_every == 0:
                 result = evaluate(agents.actor, spec, eval_env, args.env_id, args.eval_episodes, device)

@@ -159,12 +159,7 @@ def check_mechanism_args(args) -> None:
     def fail(flag, why):
         sys.exit(f"error: --{flag} {why}")
 
-    if args.aep_window < 2:
-        fail("aep-window", f"must be at least 2, got {args.aep_window}")
-    if not 0 < args.aep_sigma_min <= args.aep_sigma_max:
-        fail("aep-sigma-min", f"({args.aep_sigma_min}) must be positive and not above --aep-sigma-max ({args.aep_sigma_max})")
-    if args.aep_eta_up < 1 or not 0 < args.aep_eta_down <= 1:
-        fail("aep-eta-up" if args.aep_eta_up < 1 else "aep-eta-down", "must be >= 1 (up) and in (0, 1] (down)")
+    check_aep_args(args)
     if not 1 <= args.hsp_clusters <= args.buffer_size:
         fail("hsp-clusters", f"must be in [1, --buffer-size], got {args.hsp_clusters}")
     for name in ("hsp_kmeans_iters", "hsp_fit_samples", "hsp_refit_every", "ddu_period"):
@@ -384,6 +379,18 @@ class ReplayBuffer:
 
 
 # --- shared: aep ---
+def check_aep_args(args) -> None:
+    """The AEP flags of SPEC section 4; one-line message naming the flag."""
+    if args.aep_window < 2:
+        sys.exit(f"error: --aep-window must be at least 2, got {args.aep_window}")
+    if not 0 < args.aep_sigma_min <= args.aep_sigma_max:
+        sys.exit(f"error: --aep-sigma-min ({args.aep_sigma_min}) must be positive and not above --aep-sigma-max ({args.aep_sigma_max})")
+    if args.aep_eta_up < 1:
+        sys.exit(f"error: --aep-eta-up must be >= 1, got {args.aep_eta_up}")
+    if not 0 < args.aep_eta_down <= 1:
+        sys.exit(f"error: --aep-eta-down must be in (0, 1], got {args.aep_eta_down}")
+
+
 class AdaptiveExploration:
     """AEP (Section 3.1, SPEC section 4): one Gaussian noise std per agent, driven by its TD error.
 
@@ -822,6 +829,11 @@ if __name__ == "__main__":
     for i, d in enumerate(spec.act_dims):
         act_mask[i, :d] = 1.0
 
+    def new_priority(batch):
+        td = agents.td_errors(batch).mean()
+        assert_finite(global_step, stored_transition_td_error=td)
+        return td
+
     start_time = time.time()
     obs, _ = env.reset(seed=args.seed)
     obs_np = spec.obs_array(obs)
@@ -844,7 +856,7 @@ if __name__ == "__main__":
             # a truncation (the 25-step limit) is not a termination: the target bootstraps (SPEC section 1)
             done = [terminations[x] for x in spec.agents]
             if args.hsp:  # stored with its TD error under the current networks as priority (Table 2, steps 7-8)
-                rb.add_prioritized(obs_np, actions, rew, next_obs_np, done, lambda b: agents.td_errors(b).mean())
+                rb.add_prioritized(obs_np, actions, rew, next_obs_np, done, new_priority)
             else:
                 rb.add(obs_np, actions, rew, next_obs_np, done)
             ep_return += sum(rew)

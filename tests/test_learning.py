@@ -11,7 +11,8 @@ import matd3
 ENV_ID = "simple_speaker_listener_v4"
 EPISODES = 20
 # Team-return points above the random policy. Calibration (6000 steps, batch 128, 20 eval episodes),
-# margin over random on seeds 1-5: maddpg 34.2 11.5 36.8 48.2 29.4; matd3 42.8 23.2 37.9 39.9 33.9.
+# margin over random on seeds 1-5: maddpg 34.2 11.5 36.8 48.2 29.4; matd3 42.8 23.2 37.9 39.9 33.9;
+# matd3_ahd (all mechanisms on) 32.2 32.0 38.8 29.7 33.3. The test runs seed 1.
 MARGIN = 10.0
 
 
@@ -32,7 +33,7 @@ def random_policy_return(seed):
     return float(np.mean(returns))
 
 
-@pytest.mark.parametrize("script", ["maddpg.py", "matd3.py"])
+@pytest.mark.parametrize("script", ["maddpg.py", "matd3.py", "matd3_ahd.py"])
 def test_short_run_beats_random_policy(script, tmp_path):
     seed = 1
     run_script(script, ["--env-id", ENV_ID, "--seed", str(seed), "--total-timesteps", "6000", "--batch-size", "128",
