@@ -608,6 +608,8 @@ if __name__ == "__main__":
             obs_np = next_obs_np
             if not env.agents:
                 writer.add_scalar("charts/episodic_return", ep_return, global_step)
+                if "captures" in infos.get(spec.agents[0], {}):  # simple_spread_multigoal's goals reached
+                    writer.add_scalar("charts/captures", infos[spec.agents[0]]["captures"], global_step)
                 obs, _ = env.reset()
                 obs_np, ep_return = spec.obs_array(obs), 0.0
 
