@@ -222,10 +222,8 @@ class BatchedLinear(nn.Module):
                 nn.init.orthogonal_(w, gain)
                 self.weight[i, :d_in, :d_out] = w.T
 
-    def forward(self, x: torch.Tensor, members: int = None) -> torch.Tensor:
-        if members is None:
-            return torch.baddbmm(self.bias, x, self.weight)
-        return torch.baddbmm(self.bias[:members], x, self.weight[:members])
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(self.bias, x, self.weight)
 
 
 class BatchedMLP(nn.Module):
@@ -240,24 +238,23 @@ class BatchedMLP(nn.Module):
             layer.init_(d_in, d_out)
         self.tanh_out = tanh_out
 
-    def forward(self, x: torch.Tensor, members: int = None) -> torch.Tensor:
-        return self.forward_from_first(self.layers[0](x, members), members)
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.forward_from_first(self.layers[0](x))
 
-    def forward_from_first(self, h: torch.Tensor, members: int = None) -> torch.Tensor:
+    def forward_from_first(self, h: torch.Tensor) -> torch.Tensor:
         """The rest of the network, given the first layer's pre-activation `h`."""
         for layer in self.layers[1:]:
-            h = layer(torch.relu_(h), members)
+            h = layer(torch.relu_(h))
         return torch.tanh_(h) if self.tanh_out else h
 
 
 def clip_grad_norm_per_agent_(grads, max_norm: float, n_agents: int):
     """torch.nn.utils.clip_grad_norm_ for every agent separately (SPEC section 2).
 
-    grads[k] has the members on dim 0; a network of 2n members (twin critics) is agent i = member i % n.
+    Every grads[k] has the n agents on dim 0 (the grads of Q1 and Q2 together clip as one per agent).
     """
-    sq = torch.stack([g.pow(2).flatten(1).sum(1) for g in grads]).sum(0)  # [members]
-    per_agent = sq.view(-1, n_agents).sum(0).sqrt()
-    coef = (max_norm / (per_agent + 1e-6)).clamp_(max=1.0).repeat(sq.numel() // n_agents)
+    norm = torch.stack([g.pow(2).flatten(1).sum(1) for g in grads]).sum(0).sqrt()  # [n_agents]
+    coef = (max_norm / (norm + 1e-6)).clamp_(max=1.0)
     for g in grads:
         g.mul_(coef.view(-1, *([1] * (g.dim() - 1))))
 
@@ -524,8 +521,8 @@ class MADDPG:
         first = self.qf.layers[0]
         x = self.joint(batch["obs"], batch["act"]).expand(n, -1, -1)
         w_own = first.weight[self.members, self.own_rows] * self.own_mask  # [n, act_pad, H]
-        h = torch.baddbmm(first(x, members=n), pi - batch["act"].transpose(0, 1), w_own)
-        q1 = self.qf.forward_from_first(h, members=n)
+        h = torch.baddbmm(first(x), pi - batch["act"].transpose(0, 1), w_own)
+        q1 = self.qf.forward_from_first(h)
         actor_loss = -q1.mean(dim=(1, 2))  # [n]
         grads = torch.autograd.grad(actor_loss.sum(), self.actor_params)
         clip_grad_norm_per_agent_(grads, self.args.max_grad_norm, n)

@@ -210,10 +210,8 @@ class BatchedLinear(nn.Module):
                 nn.init.orthogonal_(w, gain)
                 self.weight[i, :d_in, :d_out] = w.T
 
-    def forward(self, x: torch.Tensor, members: int = None) -> torch.Tensor:
-        if members is None:
-            return torch.baddbmm(self.bias, x, self.weight)
-        return torch.baddbmm(self.bias[:members], x, self.weight[:members])
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(self.bias, x, self.weight)
 
 
 class BatchedMLP(nn.Module):
@@ -228,24 +226,23 @@ class BatchedMLP(nn.Module):
             layer.init_(d_in, d_out)
         self.tanh_out = tanh_out
 
-    def forward(self, x: torch.Tensor, members: int = None) -> torch.Tensor:
-        return self.forward_from_first(self.layers[0](x, members), members)
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.forward_from_first(self.layers[0](x))
 
-    def forward_from_first(self, h: torch.Tensor, members: int = None) -> torch.Tensor:
+    def forward_from_first(self, h: torch.Tensor) -> torch.Tensor:
         """The rest of the network, given the first layer's pre-activation `h`."""
         for layer in self.layers[1:]:
-            h = layer(torch.relu_(h), members)
+            h = layer(torch.relu_(h))
         return torch.tanh_(h) if self.tanh_out else h
 
 
 def clip_grad_norm_per_agent_(grads, max_norm: float, n_agents: int):
     """torch.nn.utils.clip_grad_norm_ for every agent separately (SPEC section 2).
 
-    grads[k] has the members on dim 0; a network of 2n members (twin critics) is agent i = member i % n.
+    Every grads[k] has the n agents on dim 0 (the grads of Q1 and Q2 together clip as one per agent).
     """
-    sq = torch.stack([g.pow(2).flatten(1).sum(1) for g in grads]).sum(0)  # [members]
-    per_agent = sq.view(-1, n_agents).sum(0).sqrt()
-    coef = (max_norm / (per_agent + 1e-6)).clamp_(max=1.0).repeat(sq.numel() // n_agents)
+    norm = torch.stack([g.pow(2).flatten(1).sum(1) for g in grads]).sum(0).sqrt()  # [n_agents]
+    coef = (max_norm / (norm + 1e-6)).clamp_(max=1.0)
     for g in grads:
         g.mul_(coef.view(-1, *([1] * (g.dim() - 1))))
 
@@ -410,13 +407,16 @@ class MATD3:
         n = spec.n
         self.spec, self.n, self.args, self.device = spec, n, args, device
         self.actor = BatchedMLP(n, spec.obs_dims, spec.act_dims, tanh_out=True).to(device)
-        # Members 0..n-1 are Q1 of each agent, n..2n-1 their Q2; every critic sees all obs and actions.
-        self.qf = BatchedMLP(2 * n, [spec.critic_in] * 2 * n, [1] * 2 * n).to(device)
+        # Twin critics, each one network of n members; every critic sees all obs and actions.
+        self.qf1 = BatchedMLP(n, [spec.critic_in] * n, [1] * n).to(device)
+        self.qf2 = BatchedMLP(n, [spec.critic_in] * n, [1] * n).to(device)
         self.target_actor = BatchedMLP(n, spec.obs_dims, spec.act_dims, tanh_out=True).to(device)
-        self.target_qf = BatchedMLP(2 * n, [spec.critic_in] * 2 * n, [1] * 2 * n).to(device)
-        self.target_actor.load_state_dict(self.actor.state_dict())
-        self.target_qf.load_state_dict(self.qf.state_dict())
-        self.actor_params, self.qf_params = list(self.actor.parameters()), list(self.qf.parameters())
+        self.target_qf1 = BatchedMLP(n, [spec.critic_in] * n, [1] * n).to(device)
+        self.target_qf2 = BatchedMLP(n, [spec.critic_in] * n, [1] * n).to(device)
+        for target, net in ((self.target_actor, self.actor), (self.target_qf1, self.qf1), (self.target_qf2, self.qf2)):
+            target.load_state_dict(net.state_dict())
+        self.actor_params = list(self.actor.parameters())
+        self.qf_params = list(self.qf1.parameters()) + list(self.qf2.parameters())
         self.actor_optimizer = make_adam(self.actor_params, args.actor_lr)
         self.qf_optimizer = make_adam(self.qf_params, args.critic_lr)
         self.obs_idx, self.act_idx = spec.obs_idx.to(device), spec.act_idx.to(device)
@@ -440,22 +440,22 @@ class MATD3:
         n, args = self.n, self.args
         next_act = self.target_actor(batch["next_obs"].transpose(0, 1))  # [n, B, act_pad]
         next_act = smoothed_target_actions(next_act, args.policy_noise, args.noise_clip)
-        next_in = self.joint(batch["next_obs"], next_act.transpose(0, 1))
-        next_q = self.target_qf(next_in.expand(2 * n, *next_in.shape)).squeeze(-1)  # [2n, B]
-        return td3_target(batch["rew"].T, batch["done"].T, next_q[:n], next_q[n:], args.gamma)
+        next_in = self.joint(batch["next_obs"], next_act.transpose(0, 1)).expand(n, -1, -1)
+        next_q1, next_q2 = self.target_qf1(next_in).squeeze(-1), self.target_qf2(next_in).squeeze(-1)  # [n, B]
+        return td3_target(batch["rew"].T, batch["done"].T, next_q1, next_q2, args.gamma)
 
     @torch.no_grad()
     def td_errors(self, batch):
         """|y_i - Q1_i| [n, B] under the current networks, without a gradient step."""
-        q1 = self.qf(self.joint(batch["obs"], batch["act"]).expand(self.n, -1, -1), members=self.n).squeeze(-1)
+        q1 = self.qf1(self.joint(batch["obs"], batch["act"]).expand(self.n, -1, -1)).squeeze(-1)
         return (q1 - self.td_target(batch)).abs()
 
     def update_critic(self, batch, weights=None):
         """One critic step (critic loss `mean(w (y - Q)^2)`); returns per-critic losses [2n] and |y - Q1| [n, B]."""
         n, args = self.n, self.args
         y = self.td_target(batch)  # [n, B]
-        q = self.qf(self.joint(batch["obs"], batch["act"]).expand(2 * n, -1, -1)).squeeze(-1)
-        td = q - y.repeat(2, 1)  # [2n, B]
+        x = self.joint(batch["obs"], batch["act"]).expand(n, -1, -1)
+        td = torch.cat([self.qf1(x), self.qf2(x)]).squeeze(-1) - y.repeat(2, 1)  # [2n, B]: Q1 rows, then Q2
         sq = td.square()
         qf_loss = (sq if weights is None else sq * weights).mean(1)  # [2n]
         grads = torch.autograd.grad(qf_loss.sum(), self.qf_params)
@@ -472,19 +472,19 @@ class MATD3:
         # Agent i's action enters Q1_i's first layer linearly, so Q1_i's layer-1 pre-activation is the
         # batch input's plus (pi_i - a_i) @ (the rows of W1_i that read agent i's action): the same
         # maths as rebuilding the joint input per agent, without n copies of it.
-        first = self.qf.layers[0]
+        first = self.qf1.layers[0]
         x = self.joint(batch["obs"], batch["act"]).expand(n, -1, -1)
         w_own = first.weight[self.members, self.own_rows] * self.own_mask  # [n, act_pad, H]
-        h = torch.baddbmm(first(x, members=n), pi - batch["act"].transpose(0, 1), w_own)
-        q1 = self.qf.forward_from_first(h, members=n)
+        h = torch.baddbmm(first(x), pi - batch["act"].transpose(0, 1), w_own)
+        q1 = self.qf1.forward_from_first(h)
         actor_loss = -q1.mean(dim=(1, 2))  # [n]
         grads = torch.autograd.grad(actor_loss.sum(), self.actor_params)
         clip_grad_norm_per_agent_(grads, self.args.max_grad_norm, n)
         for p, g in zip(self.actor_params, grads):
             p.grad = g
         self.actor_optimizer.step()
-        soft_update_(self.target_actor, self.actor, self.args.tau)
-        soft_update_(self.target_qf, self.qf, self.args.tau)
+        for target, net in ((self.target_actor, self.actor), (self.target_qf1, self.qf1), (self.target_qf2, self.qf2)):
+            soft_update_(target, net, self.args.tau)
         return actor_loss.detach()
 # --- end shared ---
 

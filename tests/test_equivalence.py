@@ -10,9 +10,9 @@ def copy_into_reference(batched, ref):
     with torch.no_grad():
         n = ref.spec.n
         for i in range(n):
-            nets = [(batched.actor, i, ref.actors[i]), (batched.qf, i, ref.q1s[i]), (batched.qf, n + i, ref.q2s[i])]
-            nets += [(batched.target_actor, i, ref.target_actors[i]), (batched.target_qf, i, ref.target_q1s[i]),
-                     (batched.target_qf, n + i, ref.target_q2s[i])]
+            nets = [(batched.actor, i, ref.actors[i]), (batched.qf1, i, ref.q1s[i]), (batched.qf2, i, ref.q2s[i])]
+            nets += [(batched.target_actor, i, ref.target_actors[i]), (batched.target_qf1, i, ref.target_q1s[i]),
+                     (batched.target_qf2, i, ref.target_q2s[i])]
             for net, member, seq in nets:
                 linears = [m for m in seq if isinstance(m, torch.nn.Linear)]
                 for layer, lin in zip(net.layers, linears):
@@ -24,9 +24,9 @@ def copy_into_reference(batched, ref):
 def assert_same(batched, ref, atol):
     n = ref.spec.n
     for i in range(n):
-        for net, member, seq in [(batched.actor, i, ref.actors[i]), (batched.qf, i, ref.q1s[i]),
-                                 (batched.qf, n + i, ref.q2s[i]), (batched.target_actor, i, ref.target_actors[i]),
-                                 (batched.target_qf, n + i, ref.target_q2s[i])]:
+        for net, member, seq in [(batched.actor, i, ref.actors[i]), (batched.qf1, i, ref.q1s[i]),
+                                 (batched.qf2, i, ref.q2s[i]), (batched.target_actor, i, ref.target_actors[i]),
+                                 (batched.target_qf1, i, ref.target_q1s[i]), (batched.target_qf2, i, ref.target_q2s[i])]:
             linears = [m for m in seq if isinstance(m, torch.nn.Linear)]
             for layer, lin in zip(net.layers, linears):
                 d_out, d_in = lin.weight.shape
@@ -40,14 +40,14 @@ def assert_same(batched, ref, atol):
 def test_batched_matd3_equals_per_agent_networks(env_id):
     torch.manual_seed(0)
     # smoothing noise off: both sides then draw no random numbers; a small clip norm so clipping acts
-    args = matd3.Args(env_id=env_id, policy_noise=0.0, max_grad_norm=0.5, actor_lr=1e-2, critic_lr=1e-2)
+    args = matd3.Args(env_id=env_id, policy_noise=0.0, max_grad_norm=0.5)
     env = matd3.make_env(env_id)
     spec = matd3.EnvSpec(env)
     batched = matd3.MATD3(spec, args, torch.device("cpu"))
     ref = sps.PerAgentMATD3(spec, args)
     copy_into_reference(batched, ref)
     assert_same(batched, ref, atol=0)
-    before = [p.detach().clone() for p in list(batched.actor.parameters()) + list(batched.qf.parameters())]
+    before = [p.detach().clone() for p in batched.actor_params + batched.qf_params]
     rb = matd3.ReplayBuffer(512, spec, "cpu")
     obs, _ = env.reset(seed=0)
     gen = torch.Generator().manual_seed(1)
@@ -67,5 +67,5 @@ def test_batched_matd3_equals_per_agent_networks(env_id):
             batched.update_actor(batch)
             ref.update_actor(batch)
     assert_same(batched, ref, atol=1e-5)
-    after = list(batched.actor.parameters()) + list(batched.qf.parameters())
+    after = batched.actor_params + batched.qf_params
     assert all((a - b).abs().max() > 1e-3 for a, b in zip(after, before))  # the updates really moved them

@@ -129,14 +129,17 @@ def test_linear_noise_schedule():
 
 def test_per_agent_gradient_clipping_matches_torch():
     torch.manual_seed(0)
-    grads = [torch.randn(6, 4, 3) * 10, torch.randn(6, 1, 3)]  # 2n members, n = 3 agents
+    # Q1 and Q2 weights and biases of n = 3 agents; one agent's gradient is tiny and must stay unclipped
+    grads = [torch.randn(3, 4, 3) * 10, torch.randn(3, 1, 3), torch.randn(3, 4, 3), torch.randn(3, 1, 3)]
+    for g in grads:
+        g[1] *= 1e-3
     clipped = [g.clone() for g in grads]
     matd3.clip_grad_norm_per_agent_(clipped, 1.0, 3)
     for i in range(3):
-        own = [grads[0][i], grads[1][i], grads[0][i + 3], grads[1][i + 3]]  # Q1_i and Q2_i together
-        ref = [torch.nn.Parameter(torch.zeros_like(g)) for g in own]
-        for p, g in zip(ref, own):
-            p.grad = g.clone()
+        ref = [torch.nn.Parameter(torch.zeros_like(g[i])) for g in grads]  # Q1_i and Q2_i clip together
+        for p, g in zip(ref, grads):
+            p.grad = g[i].clone()
         torch.nn.utils.clip_grad_norm_(ref, 1.0)
-        for p, g in zip(ref, [clipped[0][i], clipped[1][i], clipped[0][i + 3], clipped[1][i + 3]]):
-            torch.testing.assert_close(p.grad, g)
+        for p, g in zip(ref, clipped):
+            torch.testing.assert_close(p.grad, g[i])
+    torch.testing.assert_close(clipped[0][1], grads[0][1])
