@@ -7,6 +7,7 @@
 import csv
 import importlib
 import os
+import pickle
 import random
 import signal
 import sys
@@ -37,7 +38,15 @@ class Args:
     eval_only: bool = False
     """evaluate the actors of `--load` for `--eval-episodes` episodes and exit"""
     load: str = ""
-    """path of a `.cleanrl_model` file written by `--save-model`"""
+    """path of a `.cleanrl_model` file (or a checkpoint) whose actors to load"""
+    checkpoint_every: int = 0
+    """write `runs/{run_name}/checkpoint.pt` every this many env steps (0: only when stopped)"""
+    checkpoint_buffer: bool = False
+    """include the replay buffer in checkpoints (needed for an exact resume)"""
+    resume: str = ""
+    """continue the run of this checkpoint, in its folder, with the flags it was started with"""
+    capture_video: bool = False
+    """write a GIF of the final evaluation's first episode (all episodes with `--eval-only`)"""
 
     # Algorithm specific arguments (SPEC section 2, paper Table 5)
     env_id: str = "simple_spread_v3"
@@ -150,6 +159,10 @@ def check_args(args) -> None:
         fail("eval-only", "needs --load PATH")
     if args.load and not os.path.isfile(args.load):
         fail("load", f"'{args.load}' is not a file")
+    if args.resume and not os.path.isfile(args.resume):
+        fail("resume", f"'{args.resume}' is not a file")
+    if args.checkpoint_every < 0:
+        fail("checkpoint-every", f"must be >= 0, got {args.checkpoint_every}")
 # --- end shared ---
 
 
@@ -327,11 +340,13 @@ def soft_update_(target: nn.Module, source: nn.Module, tau: float):
     torch._foreach_lerp_(list(target.parameters()), list(source.parameters()), tau)
 
 
-def assert_finite(global_step: int, **losses):
-    """Stop training with a message naming the step and the loss when a loss is NaN or inf."""
-    for name, value in losses.items():
-        if not bool(torch.isfinite(value).all()):
-            sys.exit(f"error: non-finite {name} at step {global_step} ({value.tolist()}); training stopped")
+class NonFiniteLoss(Exception):
+    """A NaN or inf loss, caught before its optimiser step: the networks stay finite."""
+
+
+def check_finite(name: str, value: torch.Tensor):
+    if not bool(torch.isfinite(value).all()):
+        raise NonFiniteLoss(f"{name} {value.tolist()}")
 # --- end shared ---
 
 
@@ -372,6 +387,14 @@ class ReplayBuffer:
 
     def sample(self, batch_size: int) -> dict:
         return self.get(torch.randint(0, self.size, (batch_size,), device=self.device))
+
+    def state_dict(self, with_data: bool) -> dict:
+        return {"pos": self.pos, "size": self.size, "storage": self.storage[: self.size].cpu().clone()} if with_data else {}
+
+    def load_state_dict(self, state: dict):
+        if state:
+            self.pos, self.size = state["pos"], state["size"]
+            self.storage[: self.size].copy_(state["storage"])
 # --- end shared ---
 
 
@@ -412,6 +435,12 @@ class AdaptiveExploration:
         self.history[self.count % self.window] = delta
         self.count += 1
         return self.sigma
+
+    def state_dict(self) -> dict:
+        return {"sigma": self.sigma, "threshold": self.threshold, "history": self.history, "count": self.count}
+
+    def load_state_dict(self, state: dict):
+        self.sigma, self.threshold, self.history, self.count = (state[k] for k in ("sigma", "threshold", "history", "count"))
 
 
 def aep_threshold(history: torch.Tensor, m: float) -> torch.Tensor:
@@ -555,6 +584,28 @@ class ClusteredReplayBuffer(ReplayBuffer):
         self.where[order] = np.arange(n) - starts[labels[order]]
         self.cluster[:n] = labels
 
+    def state_dict(self, with_data: bool) -> dict:
+        """The fit (centroids, standardisation) and RNG always; the per-slot bookkeeping with the data."""
+        state = {**super().state_dict(with_data), "centroids": self.centroids, "feat_mean": self.feat_mean,
+                 "feat_std": self.feat_std, "rng": self.rng.bit_generator.state}
+        if with_data:
+            n = self.size
+            state.update(cluster=self.cluster[:n].copy(), priority=self.priority[:n].copy(), counts=self.counts.copy(),
+                         sums=self.sums.copy(), members=[self.members[c, : self.counts[c]].copy() for c in range(self.k)])
+        return state
+
+    def load_state_dict(self, state: dict):
+        super().load_state_dict(state)
+        self.centroids, self.feat_mean, self.feat_std = state["centroids"], state["feat_mean"], state["feat_std"]
+        self.rng.bit_generator.state = state["rng"]
+        if "cluster" in state:
+            n = self.size
+            self.cluster[:n], self.priority[:n] = state["cluster"], state["priority"]
+            self.counts[:], self.sums[:] = state["counts"], state["sums"]
+            for c, members in enumerate(state["members"]):
+                self.members[c, : len(members)] = members
+                self.where[members] = np.arange(len(members))
+
     def cluster_priorities(self) -> np.ndarray:
         return np.divide(self.sums, self.counts, out=np.zeros(self.k), where=self.counts > 0)
 
@@ -594,6 +645,13 @@ class DynamicDelay:
             self.interval = ddu_rule(self.interval, float(self.td_fast), float(self.td_slow), float(self.td_peak), self.band, self.low)
         return self.interval
 
+    def state_dict(self) -> dict:
+        return {k: getattr(self, k) for k in ("interval", "td_fast", "td_slow", "td_peak", "steps")}
+
+    def load_state_dict(self, state: dict):
+        for k, v in state.items():
+            setattr(self, k, v)
+
 
 # --- shared: evaluation ---
 def act_noiseless(actor, spec: EnvSpec, obs_np: np.ndarray, device) -> np.ndarray:
@@ -602,14 +660,20 @@ def act_noiseless(actor, spec: EnvSpec, obs_np: np.ndarray, device) -> np.ndarra
         return actor(x).squeeze(1).cpu().numpy()
 
 
-def evaluate(actor, spec: EnvSpec, env, env_id: str, episodes: int, device) -> dict:
-    """Mean returns of `episodes` noiseless episodes: team, per agent and paper scale (SPEC section 3)."""
+def evaluate(actor, spec: EnvSpec, env, env_id: str, episodes: int, device, frames=None, record=0) -> dict:
+    """Mean returns of `episodes` noiseless episodes: team, per agent and paper scale (SPEC section 3).
+
+    With a `frames` list, the first `record` episodes are rendered into it (env made with rgb_array).
+    """
     team, per_agent = [], []
-    for _ in range(episodes):
+    for episode in range(episodes):
         obs, _ = env.reset()
         ret = np.zeros(spec.n)
         steps = 0
+        recording = frames is not None and episode < record
         while env.agents:
+            if recording:
+                frames.append(env.render())
             obs, rew, _, _, _ = env.step(spec.env_actions(act_noiseless(actor, spec, spec.obs_array(obs), device)))
             ret += [rew[a] for a in spec.agents]
             steps += 1
@@ -624,11 +688,30 @@ def evaluate(actor, spec: EnvSpec, env, env_id: str, episodes: int, device) -> d
     return result
 
 
-class EvalLog:
-    """`runs/<run_name>/eval.csv`, one row per evaluation (SPEC section 3); flushed every row."""
+def write_gif(path: str, frames):
+    from PIL import Image  # pillow comes with tensorboard
 
-    def __init__(self, path: str):
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    images = [Image.fromarray(f) for f in frames]
+    images[0].save(path, save_all=True, append_images=images[1:], duration=100, loop=0)
+    print(f"video written to {path}")
+
+
+class EvalLog:
+    """`runs/<run_name>/eval.csv`, one row per evaluation (SPEC section 3); flushed every row.
+
+    `keep_until`: on resume, rows written after the checkpoint's step are dropped first.
+    """
+
+    def __init__(self, path: str, keep_until: int = None):
         self.path, self.file, self.writer = path, None, None
+        if keep_until is not None and os.path.exists(path):
+            with open(path) as f:
+                lines = f.readlines()
+            kept = lines[:1] + [ln for ln in lines[1:] if int(ln.split(",")[0]) <= keep_until]
+            with open(path + ".tmp", "w") as f:
+                f.writelines(kept)
+            os.replace(path + ".tmp", path)
 
     def write(self, global_step: int, result: dict):
         if self.writer is None:
@@ -652,27 +735,105 @@ def save_model(path: str, actor, spec: EnvSpec, args):
     )
 
 
-def load_actor(path: str, spec: EnvSpec, env_id: str, device):
-    """Actors of a `--save-model` file, checked against the task; exits with a message on mismatch."""
+def read_saved(path: str, flag: str) -> dict:
+    """A model or checkpoint file of these scripts; exits with a one-line message otherwise."""
     try:
-        data = torch.load(path, map_location=device, weights_only=False)
-        assert isinstance(data, dict) and "actor" in data
+        data = torch.load(path, map_location="cpu", weights_only=False)
+        assert isinstance(data, dict) and "actor" in data and "env_id" in data
+        return data
     except Exception as e:
-        sys.exit(f"error: --load {path}: not a model file of these scripts ({type(e).__name__})")
-    if data["env_id"] != env_id or data["agents"] != spec.agents or data["obs_dims"] != spec.obs_dims or data["act_dims"] != spec.act_dims:
-        sys.exit(f"error: --load {path} was trained on {data['env_id']} (agents {data['agents']}), not on {env_id}")
+        sys.exit(f"error: --{flag} {path}: not a model or checkpoint file of these scripts ({type(e).__name__})")
+
+
+def check_task(data: dict, path: str, flag: str, spec: EnvSpec, env_id: str):
+    if data["env_id"] != env_id:
+        sys.exit(f"error: --{flag} {path} was written for --env-id {data['env_id']}, not {env_id}")
+    if data["agents"] != spec.agents or data["obs_dims"] != spec.obs_dims or data["act_dims"] != spec.act_dims:
+        sys.exit(f"error: --{flag} {path}: its agents/shapes {data['agents']} {data['obs_dims']} {data['act_dims']} "
+                 f"do not match {env_id}'s {spec.agents} {spec.obs_dims} {spec.act_dims}")
+
+
+def load_actor(path: str, spec: EnvSpec, env_id: str, device):
+    """Actors of a `--save-model` file or a checkpoint, checked against the task."""
+    data = read_saved(path, "load")
+    check_task(data, path, "load", spec, env_id)
     actor = BatchedMLP(spec.n, spec.obs_dims, spec.act_dims, tanh_out=True).to(device)
     actor.load_state_dict(data["actor"])
     return actor
 
 
-def install_sigterm_handler():
-    """SIGTERM stops like Ctrl-C, so logs are flushed and the model is saved."""
+class StopFlag:
+    """Ctrl-C or SIGTERM asks the loop to stop after the current step (a second Ctrl-C aborts at once)."""
 
-    def handler(signum, frame):
-        raise KeyboardInterrupt
+    def __init__(self):
+        self.requested = False
+        signal.signal(signal.SIGTERM, self.handler)
+        signal.signal(signal.SIGINT, self.handler)
 
-    signal.signal(signal.SIGTERM, handler)
+    def handler(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        print("stopping after this step (Ctrl-C again to abort without a checkpoint)", flush=True)
+# --- end shared ---
+
+
+# --- shared: checkpoints ---
+RENDER_KEYS = ("screen", "game_font", "viewer", "renderOn")  # pygame objects: rebuilt, never saved
+
+
+def env_state(env) -> bytes:
+    """Everything an mpe2 env holds between steps (world, step count, its RNG, agent lists), pickled."""
+    raw = {k: v for k, v in env.unwrapped.__dict__.items() if k not in RENDER_KEYS}
+    return pickle.dumps((raw, list(env.agents)))
+
+
+def set_env_state(env, state: bytes):
+    raw, agents = pickle.loads(state)
+    env.unwrapped.__dict__.update(raw)
+    env.agents = agents
+
+
+def rng_state() -> dict:
+    return {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
+            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None}
+
+
+def set_rng_state(state: dict):
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+    torch.set_rng_state(state["torch"])
+    if state["cuda"] is not None and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def learner_state(learner) -> dict:
+    """State dicts of every network and optimiser the learner holds."""
+    parts = {k: v for k, v in vars(learner).items() if isinstance(v, (nn.Module, torch.optim.Optimizer))}
+    return {k: v.state_dict() for k, v in parts.items()}
+
+
+def load_learner_state(learner, state: dict):
+    for k, v in state.items():
+        getattr(learner, k).load_state_dict(v)
+
+
+def save_checkpoint(path: str, state: dict):
+    """Atomic: a temp file next to `path`, renamed over it, so a crash never leaves half a checkpoint."""
+    torch.save(state, path + ".tmp")
+    os.replace(path + ".tmp", path)
+
+
+def read_checkpoint(path: str, spec: EnvSpec, env_id: str) -> dict:
+    """A checkpoint of this script and task, or a one-line error."""
+    data = read_saved(path, "resume")
+    script = os.path.basename(__file__)
+    if "learner" not in data:
+        sys.exit(f"error: --resume {path} is a saved model, not a checkpoint (use --load to evaluate it)")
+    if data["script"] != script:
+        sys.exit(f"error: --resume {path} was written by {data['script']}, not {script}")
+    check_task(data, path, "resume", spec, env_id)
+    return data
 # --- end shared ---
 
 
@@ -746,6 +907,7 @@ class MATD3:
         td = torch.cat([self.qf1(x), self.qf2(x)]).squeeze(-1) - y.repeat(2, 1)  # [2n, B]: Q1 rows, then Q2
         sq = td.square()
         qf_loss = (sq if weights is None else sq * weights).mean(1)  # [2n]
+        check_finite("critic_loss", qf_loss)  # before any step or mechanism reads the TD error
         grads = torch.autograd.grad(qf_loss.sum(), self.qf_params)
         clip_grad_norm_per_agent_(grads, args.max_grad_norm, n)
         for p, g in zip(self.qf_params, grads):
@@ -766,6 +928,7 @@ class MATD3:
         h = torch.baddbmm(first(x), pi - batch["act"].transpose(0, 1), w_own)
         q1 = self.qf1.forward_from_first(h)
         actor_loss = -q1.mean(dim=(1, 2))  # [n]
+        check_finite("actor_loss", actor_loss)
         grads = torch.autograd.grad(actor_loss.sum(), self.actor_params)
         clip_grad_norm_per_agent_(grads, self.args.max_grad_norm, n)
         for p, g in zip(self.actor_params, grads):
@@ -782,40 +945,39 @@ if __name__ == "__main__":
     check_args(args)
     check_mechanism_args(args)
     args.exp_name = args.exp_name or default_exp_name(args)
-    run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
     torch.set_num_threads(args.threads)
     if args.cuda and not torch.cuda.is_available():
         print("notice: --cuda asked for but no GPU is available; running on the CPU")
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
     # env setup; evaluation uses its own env and seed stream
-    env, eval_env = make_env(args.env_id), make_env(args.env_id)
+    env = make_env(args.env_id)
     spec = EnvSpec(env)
+    ckpt = None
+    if args.resume:  # the run goes on with the flags it was started with, in its own folder
+        ckpt = read_checkpoint(args.resume, spec, args.env_id)
+        control = {k: getattr(args, k) for k in ("resume", "threads", "cuda")}
+        args = Args(**{**ckpt["args"], **control})
+        run_dir = os.path.dirname(os.path.abspath(args.resume))
+    else:
+        run_dir = f"runs/{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    eval_env = make_env(args.env_id, render_mode="rgb_array" if args.capture_video else None)
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
     eval_env.reset(seed=args.seed + 100_000)
 
     if args.eval_only:
         actor = load_actor(args.load, spec, args.env_id, device)
-        result = evaluate(actor, spec, eval_env, args.env_id, args.eval_episodes, device)
+        frames = [] if args.capture_video else None
+        result = evaluate(actor, spec, eval_env, args.env_id, args.eval_episodes, device, frames, args.eval_episodes)
         print(f"{args.eval_episodes} episodes of {args.load}: " + ", ".join(f"{k}={v:.3f}" for k, v in result.items()))
+        if frames:
+            write_gif(os.path.join(os.path.dirname(os.path.abspath(args.load)), "videos", "eval.gif"), frames)
         sys.exit(0)
 
-    writer = SummaryWriter(f"runs/{run_name}")
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])),
-    )
-    eval_log = EvalLog(f"runs/{run_name}/eval.csv")
-    install_sigterm_handler()
-
     agents = MATD3(spec, args, device)
-    if args.load:
-        agents.actor.load_state_dict(load_actor(args.load, spec, args.env_id, device).state_dict())
-        agents.target_actor.load_state_dict(agents.actor.state_dict())
     if args.hsp:
         rb = ClusteredReplayBuffer(args.buffer_size, spec, device, args.hsp_clusters, args.hsp_phi,
                                    args.hsp_kmeans_iters, args.hsp_fit_samples, args.seed)
@@ -824,23 +986,64 @@ if __name__ == "__main__":
     aep = AdaptiveExploration(spec.n, args.aep_window, args.aep_m, args.aep_eta_up, args.aep_eta_down,
                               args.aep_sigma_min, args.aep_sigma_max, device) if args.aep else None
     ddu = DynamicDelay(args.ddu_alpha, args.ddu_period, args.ddu_band, args.ddu_low) if args.ddu else None
-    interval = ddu.interval if ddu else args.policy_frequency
+    if args.load:
+        agents.actor.load_state_dict(load_actor(args.load, spec, args.env_id, device).state_dict())
+        agents.target_actor.load_state_dict(agents.actor.state_dict())
+    first_step, train_step, learn_elapsed, elapsed, ep_return = 0, 0, 0.0, 0.0, 0.0
+    obs, _ = env.reset(seed=args.seed)
+    obs_np = spec.obs_array(obs)
+    if ckpt:
+        try:
+            load_learner_state(agents, ckpt["learner"])
+        except (RuntimeError, KeyError, ValueError) as e:
+            sys.exit(f"error: --resume {args.resume}: its networks do not fit this task ({type(e).__name__})")
+        rb.load_state_dict(ckpt["buffer"])
+        set_env_state(env, ckpt["env"])
+        set_env_state(eval_env, ckpt["eval_env"])
+        set_rng_state(ckpt["rng"])
+        for mechanism, key in ((aep, "aep"), (ddu, "ddu")):
+            if mechanism:
+                mechanism.load_state_dict(ckpt[key])
+        first_step, train_step, ep_return, obs_np = ckpt["global_step"], ckpt["train_step"], ckpt["ep_return"], ckpt["obs"]
+        elapsed, learn_elapsed = ckpt["elapsed"], ckpt["learn_elapsed"]
+        print(f"resuming {run_dir} at step {first_step}" + ("" if ckpt["buffer"] else " with an empty replay buffer"))
+
+    writer = SummaryWriter(run_dir, purge_step=first_step if ckpt else None)
+    if not ckpt:
+        writer.add_text(
+            "hyperparameters",
+            "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])),
+        )
+    eval_log = EvalLog(f"{run_dir}/eval.csv", keep_until=first_step if ckpt else None)
+    ckpt_path = f"{run_dir}/checkpoint.pt"
+
+    def write_checkpoint(next_step):
+        save_checkpoint(ckpt_path, {
+            "script": os.path.basename(__file__), "env_id": args.env_id, "agents": spec.agents,
+            "obs_dims": spec.obs_dims, "act_dims": spec.act_dims, "args": vars(args), "actor": agents.actor.state_dict(),
+            "learner": learner_state(agents), "buffer": rb.state_dict(args.checkpoint_buffer),
+            "env": env_state(env), "eval_env": env_state(eval_env), "rng": rng_state(),
+            "global_step": next_step, "train_step": train_step, "ep_return": ep_return, "obs": obs_np,
+            "aep": aep.state_dict() if aep else None, "ddu": ddu.state_dict() if ddu else None,
+            "elapsed": time.time() - start_time, "learn_elapsed": learn_elapsed + (time.time() - learn_start if learn_start else 0.0),
+        })
+        return ckpt_path
+
+    stop = StopFlag()
     act_mask = torch.zeros(spec.n, spec.act_pad, device=device)  # zero noise on padded action dims
     for i, d in enumerate(spec.act_dims):
         act_mask[i, :d] = 1.0
+    interval = ddu.interval if ddu else args.policy_frequency
 
-    def new_priority(batch):
+    def new_priority(batch):  # a stored transition's priority: its TD error under the current networks
         td = agents.td_errors(batch).mean()
-        assert_finite(global_step, stored_transition_td_error=td)
+        check_finite("stored_transition_td_error", td)
         return td
 
-    start_time = time.time()
-    obs, _ = env.reset(seed=args.seed)
-    obs_np = spec.obs_array(obs)
-    ep_return, train_step, global_step = 0.0, 0, 0
-    learn_start_time, learn_start_step = None, 0
+    start_time, learn_start, learn_steps = time.time() - elapsed, None, 0
+    global_step = first_step
     try:
-        for global_step in range(args.total_timesteps):
+        for global_step in range(first_step, args.total_timesteps):
             # every step acts with the policy plus Gaussian noise (paper Table 1, step 5)
             if aep:  # AEP replaces the linear schedule: one std per agent
                 sigma = aep.sigma.unsqueeze(1)
@@ -869,8 +1072,8 @@ if __name__ == "__main__":
                 obs_np, ep_return = spec.obs_array(obs), 0.0
 
             if rb.size > args.learning_starts:
-                if train_step == 0:
-                    learn_start_time, learn_start_step = time.time(), global_step
+                if learn_start is None:
+                    learn_start = time.time()
                 if args.hsp:
                     if train_step % args.hsp_refit_every == 0:  # at learning start, then every refit-every steps
                         rb.refit()
@@ -879,8 +1082,8 @@ if __name__ == "__main__":
                 else:
                     batch, weights = rb.sample(args.batch_size), None
                 qf_loss, td_abs = agents.update_critic(batch, weights)
-                assert_finite(global_step, critic_loss=qf_loss)  # before any mechanism reads the TD error
                 train_step += 1
+                learn_steps += 1
                 # one TD error, three readers: delta_i (AEP), per-transition |delta| (HSP), TD_t (DDU)
                 delta = td_abs.mean(1)  # [n]
                 if aep:
@@ -892,7 +1095,6 @@ if __name__ == "__main__":
                 actor_loss = None
                 if train_step % interval == 0:  # the paper's "t mod I_t = 0"
                     actor_loss = agents.update_actor(batch)
-                    assert_finite(global_step, actor_loss=actor_loss)
                 if train_step % 100 == 0:  # the only host syncs of the update path
                     n = spec.n
                     for i in range(n):
@@ -921,7 +1123,11 @@ if __name__ == "__main__":
                         writer.add_scalar("ddu/td_ewma", ddu.td_fast.item(), global_step)
 
             if (global_step + 1) % args.eval_every == 0:
-                result = evaluate(agents.actor, spec, eval_env, args.env_id, args.eval_episodes, device)
+                last = global_step + 1 == args.total_timesteps
+                frames = [] if args.capture_video and last else None
+                result = evaluate(agents.actor, spec, eval_env, args.env_id, args.eval_episodes, device, frames, 1)
+                if frames:
+                    write_gif(f"{run_dir}/videos/step{global_step + 1}.gif", frames)
                 for k, v in result.items():
                     writer.add_scalar(f"eval/{k}", v, global_step + 1)
                 eval_log.write(global_step + 1, result)
@@ -930,15 +1136,24 @@ if __name__ == "__main__":
                 eta = (args.total_timesteps - global_step - 1) / max(sps, 1)
                 paper = f" paper_return={result['paper_return']:.2f}" if "paper_return" in result else ""
                 print(f"step={global_step + 1} team_return={result['team_return']:.2f}{paper} SPS={sps} ETA={eta / 60:.1f}min", flush=True)
-        global_step += 1
-        elapsed = time.time() - start_time
-        learn_sps = (global_step - learn_start_step) / (time.time() - learn_start_time) if learn_start_time else float("nan")
-        print(f"done: {global_step} steps in {elapsed:.1f}s, SPS={global_step / elapsed:.1f}, SPS while learning={learn_sps:.1f}")
+            if args.checkpoint_every and (global_step + 1) % args.checkpoint_every == 0:
+                write_checkpoint(global_step + 1)
+            if stop.requested:
+                print(f"stopped at step {global_step + 1}; checkpoint: {write_checkpoint(global_step + 1)} (continue with --resume)")
+                break
+        else:
+            global_step = args.total_timesteps
+            elapsed = time.time() - start_time
+            learn_sps = learn_steps / (time.time() - learn_start) if learn_start else float("nan")
+            print(f"done: {global_step} steps in {elapsed:.1f}s, SPS={global_step / elapsed:.1f}, SPS while learning={learn_sps:.1f}")
+    except NonFiniteLoss as e:
+        sys.exit(f"error: non-finite {e} at step {global_step}; training stopped. "
+                 f"Checkpoint of the last finite state: {write_checkpoint(global_step + 1)}")
     except KeyboardInterrupt:
-        print(f"interrupted at step {global_step}; logs flushed" + (", model saved" if args.save_model else ""))
+        print(f"aborted at step {global_step}; logs flushed, no checkpoint")
     finally:
         if args.save_model:
-            model_path = f"runs/{run_name}/{args.exp_name}.cleanrl_model"
+            model_path = f"{run_dir}/{args.exp_name}.cleanrl_model"
             save_model(model_path, agents.actor, spec, args)
             print(f"model saved to {model_path}")
         eval_log.close()

@@ -13,6 +13,7 @@ EXPECTED = {
     "networks": SCRIPTS,
     "replay buffer": SCRIPTS,
     "evaluation": SCRIPTS,
+    "checkpoints": SCRIPTS,
     "aep": ["maddpg.py", "matd3_ahd.py"],
     "matd3 learner": ["matd3.py", "matd3_ahd.py"],
 }
