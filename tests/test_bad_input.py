@@ -1,0 +1,129 @@
+"""Every script, a table of wrong flags: a one-line message naming the problem, no traceback, no files."""
+import glob
+import os
+import runpy
+import subprocess
+import sys
+
+import pytest
+import torch
+from helpers import ROOT, TINY, run_dir, run_script
+
+SCRIPTS = ["maddpg.py", "matd3.py", "matd3_ahd.py"]
+COMMON = [
+    (["--env-id", "nope"], "--env-id"),
+    (["--total-timesteps", "0"], "--total-timesteps"),
+    (["--batch-size", "-1"], "--batch-size"),
+    (["--buffer-size", "10", "--batch-size", "20"], "--batch-size"),
+    (["--tau", "0"], "--tau"),
+    (["--tau", "1.5"], "--tau"),
+    (["--gamma", "1.1"], "--gamma"),
+    (["--learning-starts", "-5"], "--learning-starts"),
+    (["--eval-every", "0"], "--eval-every"),
+    (["--eval-episodes", "0"], "--eval-episodes"),
+    (["--actor-lr", "0"], "--actor-lr"),
+    (["--checkpoint-every", "-1"], "--checkpoint-every"),
+    (["--threads", "0"], "--threads"),
+    (["--eval-only"], "--eval-only"),
+    (["--load", "missing.cleanrl_model"], "--load"),
+    (["--resume", "missing.pt"], "--resume"),
+]
+MECHANISMS = {
+    "maddpg.py": [(["--aep-window", "1"], "--aep-window"), (["--aep-sigma-min", "0.3"], "--aep-sigma-min")],
+    "matd3_ahd.py": [
+        (["--hsp-clusters", "0"], "--hsp-clusters"),
+        (["--hsp-clusters", "2000", "--buffer-size", "1000", "--batch-size", "32"], "--hsp-clusters"),
+        (["--aep-sigma-min", "0.3"], "--aep-sigma-min"),
+        (["--aep-window", "1"], "--aep-window"),
+        (["--ddu-period", "0"], "--ddu-period"),
+        (["--ddu-alpha", "1.0"], "--ddu-alpha"),
+        (["--ddu-alpha", "0"], "--ddu-alpha"),
+        (["--hsp-phi", "-0.1"], "--hsp-phi"),
+        (["--hsp-refit-every", "0"], "--hsp-refit-every"),
+    ],
+    "matd3.py": [(["--policy-frequency", "0"], "--policy-frequency"), (["--noise-clip", "-1"], "--noise-clip")],
+}
+
+
+@pytest.fixture(scope="module")
+def saved(tmp_path_factory):
+    """Real files to feed back: each script's checkpoint and model, copies edited to claim another
+    task or other shapes, and a corrupt file."""
+    root = tmp_path_factory.mktemp("saved")
+    files = {}
+    for script in SCRIPTS:
+        cwd = root / script
+        cwd.mkdir()
+        run_script(script, ["--checkpoint-every", "300", "--save-model", *TINY], cwd)
+        run = run_dir(cwd)
+        files[(script, "checkpoint")] = os.path.join(run, "checkpoint.pt")
+        files[(script, "model")] = glob.glob(os.path.join(run, "*.cleanrl_model"))[0]
+        for kind, edit in (("other_task", {"env_id": "simple_speaker_listener_v4"}), ("bad_shape", {"obs_dims": [17, 17, 17]})):
+            data = torch.load(files[(script, "checkpoint")], weights_only=False)
+            data.update(edit)
+            files[(script, kind)] = str(root / f"{script}_{kind}.pt")
+            torch.save(data, files[(script, kind)])
+    corrupt = root / "corrupt.pt"
+    corrupt.write_bytes(b"not a checkpoint at all")
+    files["corrupt"] = str(corrupt)
+    return files
+
+
+def run_main(script, argv, cwd, monkeypatch):
+    """The script's command line, in this process (no torch import per case); returns the exit message."""
+    monkeypatch.chdir(cwd)
+    monkeypatch.setattr(sys, "argv", [script, *argv])
+    with pytest.raises(SystemExit) as exc:
+        runpy.run_path(os.path.join(ROOT, script), run_name="__main__")
+    return exc.value.code
+
+
+def check_message(message, expected, cwd):
+    assert isinstance(message, str) and message.startswith("error: "), message
+    assert "\n" not in message and expected in message, message
+    assert os.listdir(cwd) == [], os.listdir(cwd)  # nothing written: no runs/ folder, no partial files
+
+
+def table(script, saved):
+    other = "maddpg.py" if script != "maddpg.py" else "matd3.py"
+    return COMMON + MECHANISMS[script] + [
+        (["--resume", saved["corrupt"]], "not a model or checkpoint"),
+        (["--eval-only", "--load", saved["corrupt"]], "not a model or checkpoint"),
+        (["--resume", saved[(other, "checkpoint")]], f"written by {other}"),
+        (["--resume", saved[(script, "other_task")]], "written for --env-id simple_speaker_listener_v4"),
+        (["--resume", saved[(script, "bad_shape")]], "do not match"),
+        (["--resume", saved[(script, "model")]], "not a checkpoint"),
+        (["--eval-only", "--load", saved[(script, "other_task")]], "written for --env-id simple_speaker_listener_v4"),
+        (["--eval-only", "--load", saved[(script, "bad_shape")]], "do not match"),
+    ]
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_bad_flags_exit_with_one_line(script, saved, tmp_path, monkeypatch):
+    for k, (argv, expected) in enumerate(table(script, saved)):
+        cwd = tmp_path / str(k)
+        cwd.mkdir()
+        check_message(run_main(script, argv, cwd, monkeypatch), expected, cwd)
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_bad_input_from_the_shell_prints_no_traceback(script, saved, tmp_path):
+    for argv, expected in [(["--env-id", "nope"], "--env-id"), (["--resume", saved["corrupt"]], "not a model")]:
+        out = subprocess.run([sys.executable, os.path.join(ROOT, script), *argv], cwd=tmp_path, capture_output=True, text=True)
+        assert out.returncode != 0 and "Traceback" not in out.stderr
+        lines = out.stderr.strip().splitlines()
+        assert len(lines) == 1 and expected in lines[0], out.stderr
+        assert os.listdir(tmp_path) == []
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_non_finite_loss_stops_with_step_loss_and_finite_checkpoint(script, tmp_path):
+    out = run_script(script, [*TINY, "--critic-lr", "1e30", "--max-grad-norm", "1e30"], tmp_path, check=False)
+    assert out.returncode != 0 and "Traceback" not in out.stderr
+    message = out.stderr.strip().splitlines()[-1]
+    assert "non-finite" in message and "at step" in message and ("loss" in message or "td_error" in message), message
+    ckpt = torch.load(os.path.join(run_dir(tmp_path), "checkpoint.pt"), weights_only=False)
+    for net in ckpt["learner"].values():
+        for v in net.values():
+            if torch.is_tensor(v):
+                assert torch.isfinite(v).all()
