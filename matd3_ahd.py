@@ -472,15 +472,15 @@ def kmeans(x: torch.Tensor, k: int, iters: int, rng: np.random.Generator) -> tor
     With fewer distinct points than k, the extra centroids repeat a point (their clusters stay empty).
     """
     centroids = x[int(rng.integers(len(x)))].unsqueeze(0)
-    d2 = torch.cdist(x, centroids).squeeze(1).square()
+    d2 = (x - centroids).square().sum(1)
     for _ in range(1, k):
         p = d2.double().numpy()
         p = p / p.sum() if p.sum() > 0 else None  # D^2 weighting; uniform if every point is a centroid
         nxt = x[int(rng.choice(len(x), p=p))].unsqueeze(0)
         centroids = torch.cat([centroids, nxt])
-        d2 = torch.minimum(d2, torch.cdist(x, nxt).squeeze(1).square())
+        d2 = torch.minimum(d2, (x - nxt).square().sum(1))
     for _ in range(iters):
-        labels = torch.cdist(x, centroids).argmin(1)
+        labels = torch.addmm(centroids.square().sum(1), x, centroids.T, alpha=-2).argmin(1)  # |x-c|^2 - |x|^2
         counts = torch.bincount(labels, minlength=k)
         sums = torch.zeros_like(centroids).index_add_(0, labels, x)
         filled = counts > 0  # an emptied cluster keeps its centroid
@@ -517,9 +517,21 @@ class ClusteredReplayBuffer(ReplayBuffer):
         return (rows.index_select(1, self.feat_idx) - self.feat_mean) / self.feat_std
 
     def nearest(self, rows: torch.Tensor) -> np.ndarray:
+        """Nearest centroid in standardised feature space, straight from raw storage rows.
+
+        |f - c|^2 with f = (x - m) / s is, up to a term that does not depend on the cluster,
+        -2 x . (mu / s^2) + |mu / s|^2 with mu = m + s c: one matmul of the rows, no feature copy.
+        """
         if self.centroids is None:
             return np.zeros(len(rows), dtype=np.int64)  # cluster 0 before the first fit
-        return torch.cdist(self.features(rows), self.centroids).argmin(1).cpu().numpy()
+        return torch.addmm(self.assign_b, rows, self.assign_w).argmax(1).cpu().numpy()
+
+    def _set_fit(self, feat_mean, feat_std, centroids):
+        self.feat_mean, self.feat_std, self.centroids = feat_mean, feat_std, centroids
+        mu, inv_var = feat_mean + feat_std * centroids, feat_std.pow(-2)  # centroids in raw units
+        self.assign_w = torch.zeros(self.storage.shape[1], self.k, device=self.device)
+        self.assign_w[self.feat_idx] = (mu * inv_var).T
+        self.assign_b = -0.5 * (mu.square() * inv_var).sum(1)
 
     def _remove(self, slot):
         c, pos = self.cluster[slot], self.where[slot]
@@ -564,16 +576,19 @@ class ClusteredReplayBuffer(ReplayBuffer):
     def refit(self):
         """Standardise, k-means++ and Lloyd on a subsample, then reassign every stored slot."""
         n = self.size
-        stats = torch.zeros(2, len(self.feat_idx), dtype=torch.float64, device=self.device)
-        for start in range(0, n, 100_000):  # chunks: no copy of the whole buffer's features
-            f = self.storage[start : min(n, start + 100_000)].index_select(1, self.feat_idx).double()
-            stats[0] += f.sum(0)
-            stats[1] += f.square().sum(0)
-        mean = stats[0] / n
-        std = (stats[1] / n - mean.square()).clamp(min=0).sqrt()
-        self.feat_mean, self.feat_std = mean.float(), std.float().clamp(min=1e-6)
+        # mean / std of all stored data; row sums as matmuls (a column reduction is ~20x slower on CPU)
+        total = torch.zeros(2, self.storage.shape[1], dtype=torch.float64, device=self.device)
+        for start in range(0, n, 65536):
+            rows = self.storage[start : min(n, start + 65536)]
+            ones = torch.ones(1, len(rows), device=self.device)
+            total[0] += (ones @ rows)[0].double()
+            total[1] += (ones @ rows.square())[0].double()
+        mean = total[0] / n
+        std = (total[1] / n - mean.square()).clamp(min=0).sqrt()
+        self.feat_mean, self.feat_std = mean[self.feat_idx].float(), std[self.feat_idx].float().clamp(min=1e-6)
         fit = torch.from_numpy(self.rng.choice(n, size=min(n, self.fit_samples), replace=False)).to(self.device)
-        self.centroids = kmeans(self.features(self.storage.index_select(0, fit)).cpu(), self.k, self.kmeans_iters, self.rng).to(self.device)
+        centroids = kmeans(self.features(self.storage.index_select(0, fit)).cpu(), self.k, self.kmeans_iters, self.rng)
+        self._set_fit(self.feat_mean, self.feat_std, centroids.to(self.device))
         labels = np.concatenate([self.nearest(self.storage[s : min(n, s + 100_000)]) for s in range(0, n, 100_000)])
         order = np.argsort(labels, kind="stable")
         self.counts = np.bincount(labels, minlength=self.k).astype(np.int64)
@@ -596,7 +611,8 @@ class ClusteredReplayBuffer(ReplayBuffer):
 
     def load_state_dict(self, state: dict):
         super().load_state_dict(state)
-        self.centroids, self.feat_mean, self.feat_std = state["centroids"], state["feat_mean"], state["feat_std"]
+        if state["centroids"] is not None:
+            self._set_fit(state["feat_mean"], state["feat_std"], state["centroids"])
         self.rng.bit_generator.state = state["rng"]
         if "cluster" in state:
             n = self.size
