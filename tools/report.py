@@ -138,17 +138,39 @@ def fmt_ci(ci):
     return "n/a" if not np.all(np.isfinite(ci)) else f"[{ci[0]:.2f}, {ci[1]:.2f}]"
 
 
-def curve_figure(runs, scale, path):
+def panels(n, height):
+    """A row of n matplotlib panels (headless backend)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    fig, axes = plt.subplots(1, n, figsize=(5.5 * n, height), squeeze=False)
+    return fig, axes[0]
+
+
+def finish(ax, title, xlabel, ylabel):
+    ax.set_title(title)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.legend(fontsize=8)
+
+
+def save(fig, path):
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def curve_figure(runs, scale, path):
     envs = sorted({e for (e, _), seeds in runs.items() if any(scale in s for s in seeds)})
     if not envs:
         return False
-    fig, axes = plt.subplots(1, len(envs), figsize=(5.5 * len(envs), 4), squeeze=False)
-    for ax, env in zip(axes[0], envs):
+    fig, axes = panels(len(envs), 4)
+    for ax, env in zip(axes, envs):
         for (e, label), seeds in sorted(runs.items()):
             seeds = [s for s in seeds if scale in s]
             if e != env or not seeds:
@@ -162,27 +184,16 @@ def curve_figure(runs, scale, path):
                                       method="percentile", random_state=np.random.default_rng(0))
                 low, high = res.confidence_interval
                 ax.fill_between(steps, np.where(np.isfinite(low), low, mean), np.where(np.isfinite(high), high, mean), alpha=0.2)
-        ax.set_title(env)
-        ax.set_xlabel("env steps")
-        ax.set_ylabel(scale)
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return True
+        finish(ax, env, "env steps", scale)
+    return save(fig, path)
 
 
 def noise_figure(runs, path):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    panels = sorted(key for key, seeds in runs.items() if any(r["tag"].startswith("aep/noise_std") for s in seeds for r in s["mech"]))
-    if not panels:
+    keys = sorted(key for key, seeds in runs.items() if any(r["tag"].startswith("aep/noise_std") for s in seeds for r in s["mech"]))
+    if not keys:
         return False
-    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 3.6), squeeze=False)
-    for ax, (env, label) in zip(axes[0], panels):
+    fig, axes = panels(len(keys), 3.6)
+    for ax, (env, label) in zip(axes, keys):
         per_agent = defaultdict(lambda: defaultdict(list))
         for s in runs[(env, label)]:
             for r in s["mech"]:
@@ -191,14 +202,8 @@ def noise_figure(runs, path):
         for agent, by_step in sorted(per_agent.items()):
             steps = sorted(by_step)
             ax.plot(steps, [np.mean(by_step[t]) for t in steps], label=agent)
-        ax.set_title(f"{env} / {label}: AEP sigma")
-        ax.set_xlabel("env steps")
-        ax.set_ylabel("noise std (mean over seeds)")
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return True
+        finish(ax, f"{env} / {label}: AEP sigma", "env steps", "noise std (mean over seeds)")
+    return save(fig, path)
 
 
 def write_report(folders, out):
