@@ -324,7 +324,7 @@ class ReplayBuffer:
         return {"pos": self.pos, "size": self.size, "storage": self.storage[: self.size].cpu().clone()} if with_data else {}
 
     def load_state_dict(self, state: dict):
-        if state:
+        if "storage" in state:  # a checkpoint written without --checkpoint-buffer leaves the buffer empty
             self.pos, self.size = state["pos"], state["size"]
             self.storage[: self.size].copy_(state["storage"])
 # --- end shared ---
@@ -671,7 +671,7 @@ if __name__ == "__main__":
         set_rng_state(ckpt["rng"])
         first_step, train_step, ep_return, obs_np = ckpt["global_step"], ckpt["train_step"], ckpt["ep_return"], ckpt["obs"]
         elapsed, learn_elapsed = ckpt["elapsed"], ckpt["learn_elapsed"]
-        print(f"resuming {run_dir} at step {first_step}" + ("" if ckpt["buffer"] else " with an empty replay buffer"))
+        print(f"resuming {run_dir} at step {first_step}" + ("" if "storage" in ckpt["buffer"] else " with an empty replay buffer"))
 
     writer = SummaryWriter(run_dir, purge_step=first_step if ckpt else None)
     if not ckpt:

@@ -77,3 +77,17 @@ def test_capture_video_writes_gifs(tmp_path):
     for path, frames in ((gif, 25), (os.path.join(run, "videos", "eval.gif"), 50)):
         with Image.open(path) as im:
             assert im.format == "GIF" and im.n_frames == frames and im.size[0] > 100
+
+
+def test_resume_without_the_buffer_refills_it(tmp_path):
+    import torch
+    from helpers import TINY
+
+    run_script("matd3_ahd.py", [*TINY, "--checkpoint-every", "300", "--aep-window", "10"], tmp_path)
+    ckpt = os.path.join(run_dir(tmp_path), "checkpoint.pt")
+    data = torch.load(ckpt, weights_only=False)
+    assert "storage" not in data["buffer"] and data["buffer"]["centroids"] is not None  # HSP's fit is kept
+    data["args"]["total_timesteps"] = 450  # let the resumed run go on past the checkpoint
+    torch.save(data, ckpt)
+    out = run_script("matd3_ahd.py", ["--resume", ckpt], tmp_path)
+    assert "with an empty replay buffer" in out.stdout and "done: 450 steps" in out.stdout
