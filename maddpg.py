@@ -384,7 +384,9 @@ class AdaptiveExploration:
         return {"sigma": self.sigma, "threshold": self.threshold, "history": self.history, "count": self.count}
 
     def load_state_dict(self, state: dict):
-        self.sigma, self.threshold, self.history, self.count = (state[k] for k in ("sigma", "threshold", "history", "count"))
+        device = self.sigma.device  # checkpoints load on the CPU
+        self.sigma, self.threshold, self.history = (state[k].to(device) for k in ("sigma", "threshold", "history"))
+        self.count = state["count"]
 
 
 def aep_threshold(history: torch.Tensor, m: float) -> torch.Tensor:

@@ -440,7 +440,9 @@ class AdaptiveExploration:
         return {"sigma": self.sigma, "threshold": self.threshold, "history": self.history, "count": self.count}
 
     def load_state_dict(self, state: dict):
-        self.sigma, self.threshold, self.history, self.count = (state[k] for k in ("sigma", "threshold", "history", "count"))
+        device = self.sigma.device  # checkpoints load on the CPU
+        self.sigma, self.threshold, self.history = (state[k].to(device) for k in ("sigma", "threshold", "history"))
+        self.count = state["count"]
 
 
 def aep_threshold(history: torch.Tensor, m: float) -> torch.Tensor:
@@ -611,8 +613,8 @@ class ClusteredReplayBuffer(ReplayBuffer):
 
     def load_state_dict(self, state: dict):
         super().load_state_dict(state)
-        if state["centroids"] is not None:
-            self._set_fit(state["feat_mean"], state["feat_std"], state["centroids"])
+        if state["centroids"] is not None:  # checkpoints load on the CPU
+            self._set_fit(*(state[k].to(self.device) for k in ("feat_mean", "feat_std", "centroids")))
         self.rng.bit_generator.state = state["rng"]
         if "cluster" in state:
             n = self.size
@@ -664,9 +666,9 @@ class DynamicDelay:
     def state_dict(self) -> dict:
         return {k: getattr(self, k) for k in ("interval", "td_fast", "td_slow", "td_peak", "steps")}
 
-    def load_state_dict(self, state: dict):
+    def load_state_dict(self, state: dict, device=None):
         for k, v in state.items():
-            setattr(self, k, v)
+            setattr(self, k, v.to(device) if torch.is_tensor(v) and device is not None else v)
 
 
 # --- shared: evaluation ---
@@ -1017,9 +1019,10 @@ if __name__ == "__main__":
         set_env_state(env, ckpt["env"])
         set_env_state(eval_env, ckpt["eval_env"])
         set_rng_state(ckpt["rng"])
-        for mechanism, key in ((aep, "aep"), (ddu, "ddu")):
-            if mechanism:
-                mechanism.load_state_dict(ckpt[key])
+        if aep:
+            aep.load_state_dict(ckpt["aep"])
+        if ddu:
+            ddu.load_state_dict(ckpt["ddu"], device)
         first_step, train_step, ep_return, obs_np = ckpt["global_step"], ckpt["train_step"], ckpt["ep_return"], ckpt["obs"]
         elapsed, learn_elapsed = ckpt["elapsed"], ckpt["learn_elapsed"]
         print(f"resuming {run_dir} at step {first_step}" + ("" if "storage" in ckpt["buffer"] else " with an empty replay buffer"))
