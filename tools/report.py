@@ -125,7 +125,7 @@ def summarise(runs, scale):
         table[key] = {}
         for name, fn in METRICS.items():
             vals = np.array([fn(s[scale]) for s in seeds])
-            std = float(np.std(vals, ddof=1)) if len(vals) > 1 else 0.0
+            std = float(np.std(vals, ddof=1)) if len(vals) > 1 else float("nan")  # one seed: no spread
             table[key][name] = (vals, float(vals.mean()), std, bootstrap_ci(vals))
     return table
 
