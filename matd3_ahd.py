@@ -745,12 +745,14 @@ class EvalLog:
             self.file.close()
 
 
+def model_record(actor, spec: EnvSpec, args) -> dict:
+    """What evaluating the actors needs: their weights and the task they fit (checkpoints start with it too)."""
+    return {"script": os.path.basename(__file__), "env_id": args.env_id, "agents": spec.agents, "obs_dims": spec.obs_dims,
+            "act_dims": spec.act_dims, "actor": actor.state_dict(), "args": vars(args)}
+
+
 def save_model(path: str, actor, spec: EnvSpec, args):
-    torch.save(
-        {"script": os.path.basename(__file__), "env_id": args.env_id, "agents": spec.agents, "obs_dims": spec.obs_dims,
-         "act_dims": spec.act_dims, "actor": actor.state_dict(), "args": vars(args)},
-        path,
-    )
+    torch.save(model_record(actor, spec, args), path)
 
 
 def read_saved(path: str, flag: str) -> dict:
@@ -1007,7 +1009,7 @@ if __name__ == "__main__":
     if args.load:
         agents.actor.load_state_dict(load_actor(args.load, spec, args.env_id, device).state_dict())
         agents.target_actor.load_state_dict(agents.actor.state_dict())
-    first_step, train_step, learn_elapsed, elapsed, ep_return = 0, 0, 0.0, 0.0, 0.0
+    first_step, train_step, elapsed, ep_return = 0, 0, 0.0, 0.0
     obs, _ = env.reset(seed=args.seed)
     obs_np = spec.obs_array(obs)
     if ckpt:
@@ -1024,7 +1026,7 @@ if __name__ == "__main__":
         if ddu:
             ddu.load_state_dict(ckpt["ddu"], device)
         first_step, train_step, ep_return, obs_np = ckpt["global_step"], ckpt["train_step"], ckpt["ep_return"], ckpt["obs"]
-        elapsed, learn_elapsed = ckpt["elapsed"], ckpt["learn_elapsed"]
+        elapsed = ckpt["elapsed"]
         print(f"resuming {run_dir} at step {first_step}" + ("" if "storage" in ckpt["buffer"] else " with an empty replay buffer"))
 
     writer = SummaryWriter(run_dir, purge_step=first_step if ckpt else None)
@@ -1038,13 +1040,11 @@ if __name__ == "__main__":
 
     def write_checkpoint(next_step):
         save_checkpoint(ckpt_path, {
-            "script": os.path.basename(__file__), "env_id": args.env_id, "agents": spec.agents,
-            "obs_dims": spec.obs_dims, "act_dims": spec.act_dims, "args": vars(args), "actor": agents.actor.state_dict(),
-            "learner": learner_state(agents), "buffer": rb.state_dict(args.checkpoint_buffer),
+            **model_record(agents.actor, spec, args), "learner": learner_state(agents), "buffer": rb.state_dict(args.checkpoint_buffer),
             "env": env_state(env), "eval_env": env_state(eval_env), "rng": rng_state(),
             "global_step": next_step, "train_step": train_step, "ep_return": ep_return, "obs": obs_np,
             "aep": aep.state_dict() if aep else None, "ddu": ddu.state_dict() if ddu else None,
-            "elapsed": time.time() - start_time, "learn_elapsed": learn_elapsed + (time.time() - learn_start if learn_start else 0.0),
+            "elapsed": time.time() - start_time,
         })
         return ckpt_path
 
