@@ -666,9 +666,9 @@ class DynamicDelay:
     def state_dict(self) -> dict:
         return {k: getattr(self, k) for k in ("interval", "td_fast", "td_slow", "td_peak", "steps")}
 
-    def load_state_dict(self, state: dict, device=None):
-        for k, v in state.items():
-            setattr(self, k, v.to(device) if torch.is_tensor(v) and device is not None else v)
+    def load_state_dict(self, state: dict, device):
+        for k, v in state.items():  # checkpoints load on the CPU
+            setattr(self, k, v.to(device) if torch.is_tensor(v) else v)
 
 
 # --- shared: evaluation ---

@@ -162,7 +162,6 @@ def save(fig, path):
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
-    return True
 
 
 def curve_figure(runs, scale, path):
@@ -185,7 +184,8 @@ def curve_figure(runs, scale, path):
                 low, high = res.confidence_interval
                 ax.fill_between(steps, np.where(np.isfinite(low), low, mean), np.where(np.isfinite(high), high, mean), alpha=0.2)
         finish(ax, env, "env steps", scale)
-    return save(fig, path)
+    save(fig, path)
+    return True
 
 
 def noise_figure(runs, path):
@@ -203,7 +203,8 @@ def noise_figure(runs, path):
             steps = sorted(by_step)
             ax.plot(steps, [np.mean(by_step[t]) for t in steps], label=agent)
         finish(ax, f"{env} / {label}: AEP sigma", "env steps", "noise std (mean over seeds)")
-    return save(fig, path)
+    save(fig, path)
+    return True
 
 
 def write_report(folders, out):
