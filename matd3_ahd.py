@@ -723,18 +723,43 @@ class EvalLog:
 
     def __init__(self, path: str, keep_until: int = None):
         self.path, self.file, self.writer = path, None, None
+        self.newline = "\r\n"  # the csv module's line ending; a resumed file keeps its own
         if keep_until is not None and os.path.exists(path):
-            with open(path) as f:
-                lines = f.readlines()
-            kept = lines[:1] + [ln for ln in lines[1:] if int(ln.split(",")[0]) <= keep_until]
-            with open(path + ".tmp", "w") as f:
-                f.writelines(kept)
-            os.replace(path + ".tmp", path)
+            self.keep_rows_until(keep_until)
+
+    def keep_rows_until(self, step: int):
+        """Keep the header and every whole, well-formed row up to `step`; a crash mid-write or a damaged
+        line is dropped with a notice, a file without its header is refused with a one-line error."""
+        with open(self.path, "rb") as f:
+            lines = f.read().decode("utf-8", errors="replace").splitlines(keepends=True)
+        if not lines or not lines[0].startswith("global_step,"):
+            sys.exit(f"error: --resume: {self.path} does not start with its header; move it away to resume without it")
+        self.newline = "\r\n" if lines[0].endswith("\r\n") else "\n"
+        width = lines[0].count(",") + 1
+        kept, damaged = [lines[0]], 0
+        for line in lines[1:]:
+            row = parse_eval_row(line, width)
+            if row is None:
+                damaged += bool(line.strip())
+            elif row[0] <= step:
+                kept.append(line.rstrip("\r\n") + self.newline)
+        if damaged:
+            print(f"notice: dropped {damaged} damaged line(s) of {self.path}")
+        with open(self.path + ".tmp", "w", newline="") as f:
+            f.writelines(kept)
+        os.replace(self.path + ".tmp", self.path)
+
+    def rows_at(self, step: int) -> list:
+        """The rows already written for `step` (after a resume: the checkpoint's own evaluation), as dicts."""
+        if not os.path.exists(self.path):
+            return []
+        with open(self.path, newline="") as f:
+            return [r for r in csv.DictReader(f) if r["global_step"] == str(step)]
 
     def write(self, global_step: int, result: dict):
         if self.writer is None:
             self.file = open(self.path, "a", newline="")
-            self.writer = csv.DictWriter(self.file, fieldnames=["global_step"] + list(result))
+            self.writer = csv.DictWriter(self.file, fieldnames=["global_step"] + list(result), lineterminator=self.newline)
             if self.file.tell() == 0:
                 self.writer.writeheader()
         self.writer.writerow({"global_step": global_step, **result})
@@ -743,6 +768,25 @@ class EvalLog:
     def close(self):
         if self.file is not None:
             self.file.close()
+
+
+def relog_evaluation(writer, eval_log: EvalLog, step: int):
+    """The eval/ scalars of `step` from eval.csv, into TensorBoard again (after purge_step dropped them)."""
+    for row in eval_log.rows_at(step):
+        for key, value in row.items():
+            if key != "global_step" and value != "":
+                writer.add_scalar(f"eval/{key}", float(value), step)
+
+
+def parse_eval_row(line: str, width: int):
+    """A complete eval.csv row (ends with a newline, `width` fields, an integer step, numbers) or None."""
+    fields = line.rstrip("\r\n").split(",")
+    if not line.endswith("\n") or len(fields) != width or not fields[0].isdigit():
+        return None
+    try:
+        return [int(fields[0])] + [float(x) for x in fields[1:] if x != ""]
+    except ValueError:
+        return None
 
 
 def model_record(actor, spec: EnvSpec, args) -> dict:
@@ -795,6 +839,39 @@ class StopFlag:
             raise KeyboardInterrupt
         self.requested = True
         print("stopping after this step (Ctrl-C again to abort without a checkpoint)", flush=True)
+
+    def shutting_down(self):
+        """After the loop: further Ctrl-C/SIGTERM are ignored while logs and the model are written."""
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+class PipeSafeStdout:
+    """stdout that survives its reader going away (Ctrl-C on `python script.py | tee log` kills tee too):
+    on a broken pipe, output goes to /dev/null from then on and the run still stops cleanly."""
+
+    def __init__(self, stream):
+        self.stream = stream
+
+    def write(self, text):
+        try:
+            return self.stream.write(text)
+        except BrokenPipeError:
+            self.to_devnull()
+            return len(text)
+
+    def flush(self):
+        try:
+            self.stream.flush()
+        except BrokenPipeError:
+            self.to_devnull()
+
+    def to_devnull(self):
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, self.stream.fileno())  # the interpreter's final flush then succeeds too
+
+    def __getattr__(self, name):
+        return getattr(self.stream, name)
 # --- end shared ---
 
 
@@ -838,10 +915,76 @@ def load_learner_state(learner, state: dict):
         getattr(learner, k).load_state_dict(v)
 
 
+EXIT_STOPPED = 75  # exit status of a run stopped early (Ctrl-C, SIGTERM) after writing its checkpoint: not finished
+
+
+class WriteError(Exception):
+    """A file of the run could not be written (disk full, read-only folder, ...)."""
+
+
 def save_checkpoint(path: str, state: dict):
-    """Atomic: a temp file next to `path`, renamed over it, so a crash never leaves half a checkpoint."""
-    torch.save(state, path + ".tmp")
-    os.replace(path + ".tmp", path)
+    """Atomic: a temp file next to `path`, renamed over it, so a crash never leaves half a checkpoint.
+
+    Ctrl-C/SIGTERM wait until the rename is done; a failed write removes its temp file, keeps the
+    previous checkpoint and raises WriteError saying what failed.
+    """
+    blocked = hasattr(signal, "pthread_sigmask")
+    if blocked:
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    try:
+        torch.save(state, path + ".tmp")
+        os.replace(path + ".tmp", path)
+    except (OSError, RuntimeError) as e:  # torch.save reports a full disk as RuntimeError
+        if os.path.exists(path + ".tmp"):
+            os.remove(path + ".tmp")
+        kept = " (the previous checkpoint is kept)" if os.path.exists(path) else ""
+        raise WriteError(f"could not write the checkpoint {path}: {e} (disk full or folder not writable?){kept}") from None
+    finally:
+        if blocked:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+
+
+def new_run_dir(base: str) -> str:
+    """A new run's folder, created exclusively: never one that exists (a clash gets `_2`, `_3`, ...)."""
+    os.makedirs(os.path.dirname(base) or ".", exist_ok=True)
+    path, k = base, 1
+    while True:
+        try:
+            os.makedirs(path)
+            return path
+        except FileExistsError:  # same task, name and seed started in the same second
+            k += 1
+            path = f"{base}_{k}"
+
+
+def given_flags(argv) -> list:
+    """The Args fields a command line names (`--no-x` names `x`), in order."""
+    fields, names = Args.__dataclass_fields__, []
+    for token in argv:
+        if token.startswith("--"):
+            name = token[2:].split("=")[0].replace("-", "_")
+            name = name[3:] if name.startswith("no_") and name[3:] in fields else name
+            if name in fields and name not in names:
+                names.append(name)
+    return names
+
+
+RESUME_OWN_FLAGS = ("resume", "threads", "cuda", "total_timesteps", "env_id")  # what --resume takes from the command line
+
+
+def resume_args(args, saved: dict, argv):
+    """The checkpoint's flags plus --threads, --cuda and, if given, --total-timesteps from the command line.
+
+    A larger --total-timesteps extends a run past the budget it was started with: nothing in the
+    schedule depends on the total (the noise decay has its own length, HSP and DDU count training
+    steps). Returns (args, the other flags given, which --resume ignores).
+    """
+    given = given_flags(argv)
+    own = {k: getattr(args, k) for k in ("resume", "threads", "cuda")}
+    if "total_timesteps" in given:
+        own["total_timesteps"] = args.total_timesteps
+    ignored = [f"--{k.replace('_', '-')}" for k in given if k not in RESUME_OWN_FLAGS]
+    return Args(**{**saved, **own}), ignored
 
 
 def read_checkpoint(path: str, spec: EnvSpec, env_id: str) -> dict:
@@ -961,6 +1104,7 @@ class MATD3:
 
 
 if __name__ == "__main__":
+    sys.stdout = PipeSafeStdout(sys.stdout)
     args = tyro.cli(Args)
     check_args(args)
     check_mechanism_args(args)
@@ -976,8 +1120,11 @@ if __name__ == "__main__":
     ckpt = None
     if args.resume:  # the run goes on with the flags it was started with, in its own folder
         ckpt = read_checkpoint(args.resume, spec, args.env_id)
-        control = {k: getattr(args, k) for k in ("resume", "threads", "cuda")}
-        args = Args(**{**ckpt["args"], **control})
+        args, ignored = resume_args(args, ckpt["args"], sys.argv[1:])
+        if ignored:
+            print(f"notice: --resume takes the run's flags from its checkpoint; ignored: {' '.join(ignored)}")
+        if args.total_timesteps < ckpt["global_step"]:
+            sys.exit(f"error: --total-timesteps {args.total_timesteps} is below the checkpoint's step {ckpt['global_step']}")
         run_dir = os.path.dirname(os.path.abspath(args.resume))
     else:
         run_dir = f"runs/{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
@@ -1029,6 +1176,8 @@ if __name__ == "__main__":
         elapsed = ckpt["elapsed"]
         print(f"resuming {run_dir} at step {first_step}" + ("" if "storage" in ckpt["buffer"] else " with an empty replay buffer"))
 
+    if not ckpt:
+        run_dir = new_run_dir(run_dir)  # never an existing folder: two runs never mix their files
     writer = SummaryWriter(run_dir, purge_step=first_step if ckpt else None)
     if not ckpt:
         writer.add_text(
@@ -1036,6 +1185,8 @@ if __name__ == "__main__":
             "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])),
         )
     eval_log = EvalLog(f"{run_dir}/eval.csv", keep_until=first_step if ckpt else None)
+    if ckpt:  # purge_step dropped the checkpoint's own evaluation from TensorBoard: write it again
+        relog_evaluation(writer, eval_log, first_step)
     ckpt_path = f"{run_dir}/checkpoint.pt"
 
     def write_checkpoint(next_step):
@@ -1060,7 +1211,7 @@ if __name__ == "__main__":
         return td
 
     start_time, learn_start, learn_steps = time.time() - elapsed, None, 0
-    global_step = first_step
+    global_step, stopped = first_step, False
     try:
         for global_step in range(first_step, args.total_timesteps):
             # every step acts with the policy plus Gaussian noise (paper Table 1, step 5)
@@ -1092,7 +1243,7 @@ if __name__ == "__main__":
 
             if rb.size > args.learning_starts:
                 if learn_start is None:
-                    learn_start = time.time()
+                    learn_start, learn_first = time.time(), global_step
                 if args.hsp:
                     if train_step % args.hsp_refit_every == 0:  # at learning start, then every refit-every steps
                         rb.refit()
@@ -1141,8 +1292,8 @@ if __name__ == "__main__":
                         writer.add_scalar("ddu/actor_interval", interval, global_step)
                         writer.add_scalar("ddu/td_ewma", ddu.td_fast.item(), global_step)
 
-            if (global_step + 1) % args.eval_every == 0:
-                last = global_step + 1 == args.total_timesteps
+            last = global_step + 1 == args.total_timesteps
+            if (global_step + 1) % args.eval_every == 0 or last:  # the last step is always evaluated
                 frames = [] if args.capture_video and last else None
                 result = evaluate(agents.actor, spec, eval_env, args.env_id, args.eval_episodes, device, frames, 1)
                 if frames:
@@ -1152,15 +1303,19 @@ if __name__ == "__main__":
                 eval_log.write(global_step + 1, result)
                 sps = int((global_step + 1) / (time.time() - start_time))
                 writer.add_scalar("charts/SPS", sps, global_step + 1)
-                eta = (args.total_timesteps - global_step - 1) / max(sps, 1)
+                rate = (global_step + 1 - learn_first) / (time.time() - learn_start) if learn_start else sps  # while learning
+                eta = (args.total_timesteps - global_step - 1) / max(rate, 1e-9)
                 paper = f" paper_return={result['paper_return']:.2f}" if "paper_return" in result else ""
                 print(f"step={global_step + 1} team_return={result['team_return']:.2f}{paper} SPS={sps} ETA={eta / 60:.1f}min", flush=True)
             if args.checkpoint_every and (global_step + 1) % args.checkpoint_every == 0:
                 write_checkpoint(global_step + 1)
             if stop.requested:
                 print(f"stopped at step {global_step + 1}; checkpoint: {write_checkpoint(global_step + 1)} (continue with --resume)")
+                stopped = True
                 break
         else:
+            if args.checkpoint_every and args.total_timesteps % args.checkpoint_every:
+                write_checkpoint(args.total_timesteps)  # the last step too, so --resume can extend the run
             global_step = args.total_timesteps
             elapsed = time.time() - start_time
             learn_sps = learn_steps / (time.time() - learn_start) if learn_start else float("nan")
@@ -1168,14 +1323,25 @@ if __name__ == "__main__":
     except NonFiniteLoss as e:
         sys.exit(f"error: non-finite {e} at step {global_step}; training stopped. "
                  f"Checkpoint of the last finite state: {write_checkpoint(global_step + 1)}")
+    except WriteError as e:
+        sys.exit(f"error: {e}")
+    except OSError as e:  # eval.csv, a GIF, ...: say what failed and where
+        sys.exit(f"error: writing into {run_dir} failed at step {global_step}: {e}")
     except KeyboardInterrupt:
         print(f"aborted at step {global_step}; logs flushed, no checkpoint")
+        stopped = True
     finally:
+        stop.shutting_down()
         if args.save_model:
             model_path = f"{run_dir}/{args.exp_name}.cleanrl_model"
-            save_model(model_path, agents.actor, spec, args)
-            print(f"model saved to {model_path}")
+            try:
+                save_model(model_path, agents.actor, spec, args)
+                print(f"model saved to {model_path}")
+            except (OSError, RuntimeError) as e:
+                print(f"error: could not save the model to {model_path}: {e}", file=sys.stderr)
         eval_log.close()
         writer.close()
         env.close()
         eval_env.close()
+    if stopped:
+        sys.exit(EXIT_STOPPED)  # not finished: a sweep must not count it as done

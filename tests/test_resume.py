@@ -35,7 +35,7 @@ def test_ctrl_c_then_resume_equals_uninterrupted(script, tmp_path):
             proc.send_signal(signal.SIGINT)  # Ctrl-C mid-run
             break
     out, err = proc.communicate(timeout=120)
-    assert proc.returncode == 0 and "stopped at step" in out and "Traceback" not in err, out + err
+    assert proc.returncode == 75 and "stopped at step" in out and "Traceback" not in err, out + err
     ckpt = glob.glob(str(tmp_path / "b" / "runs" / "*" / "checkpoint.pt"))[0]
     assert len(eval_csv(tmp_path / "b").splitlines()) < 9  # it really stopped early
     env_id = CASES[script][CASES[script].index("--env-id") + 1] if "--env-id" in CASES[script] else "simple_spread_v3"
@@ -91,3 +91,69 @@ def test_resume_without_the_buffer_refills_it(tmp_path):
     torch.save(data, ckpt)
     out = run_script("matd3_ahd.py", ["--resume", ckpt], tmp_path)
     assert "with an empty replay buffer" in out.stdout and "done: 450 steps" in out.stdout
+
+
+def eval_steps_in_tensorboard(run):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(run, size_guidance={"scalars": 0})
+    acc.Reload()
+    return [e.step for e in acc.Scalars("eval/team_return")]
+
+
+def test_tensorboard_keeps_every_evaluation_after_a_resume(tmp_path):
+    """kill -9 after a checkpoint taken on an evaluation step: TensorBoard still has that evaluation."""
+    flags = FLAGS + ["--checkpoint-every", "200"]
+    proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "matd3.py"), *flags], cwd=tmp_path,
+                            stdout=subprocess.PIPE, text=True)
+    for line in proc.stdout:
+        if line.startswith("step=300"):
+            proc.kill()
+            break
+    proc.wait()
+    run = run_dir(tmp_path)
+    run_script("matd3.py", ["--resume", os.path.join(run, "checkpoint.pt")], tmp_path)
+    with open(os.path.join(run, "eval.csv")) as f:
+        csv_steps = [int(line.split(",")[0]) for line in f.readlines()[1:]]
+    assert csv_steps == list(range(100, 801, 100))
+    assert sorted(set(eval_steps_in_tensorboard(run))) == csv_steps
+
+
+def test_resume_extends_a_finished_run_to_a_larger_budget(tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    longer = FLAGS[:1] + ["1200"] + FLAGS[2:]
+    run_script("matd3_ahd.py", longer + CASES["matd3_ahd.py"], tmp_path / "a")
+    run_script("matd3_ahd.py", FLAGS + CASES["matd3_ahd.py"] + ["--checkpoint-every", "10000"], tmp_path / "b")
+    ckpt = os.path.join(run_dir(tmp_path / "b"), "checkpoint.pt")  # written at the last step
+    low = run_script("matd3_ahd.py", ["--resume", ckpt, "--total-timesteps", "500"], tmp_path / "b", check=False)
+    assert low.returncode != 0 and "below the checkpoint's step 800" in low.stderr
+    out = run_script("matd3_ahd.py", ["--resume", ckpt, "--total-timesteps", "1200", "--gamma", "0.5"], tmp_path / "b")
+    assert "ignored: --gamma" in out.stdout and "done: 1200 steps" in out.stdout
+    assert eval_csv(tmp_path / "b") == eval_csv(tmp_path / "a")
+
+
+def test_runs_started_in_the_same_second_get_their_own_folders(tmp_path, monkeypatch):
+    import itertools
+    import runpy
+    import time
+
+    from helpers import TINY
+
+    clock = itertools.count(1_800_000_000.0, 1e-6)
+    monkeypatch.setattr(time, "time", lambda: next(clock))  # both runs start in the same second
+    monkeypatch.setattr(sys, "stdout", sys.stdout)  # the scripts wrap stdout; put it back afterwards
+    handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    monkeypatch.chdir(tmp_path)
+    try:
+        for _ in range(2):
+            monkeypatch.setattr(sys, "argv", ["matd3.py", *TINY, "--total-timesteps", "150"])
+            runpy.run_path(os.path.join(ROOT, "matd3.py"), run_name="__main__")
+    finally:
+        signal.signal(signal.SIGINT, handlers[0])
+        signal.signal(signal.SIGTERM, handlers[1])
+    base = "simple_spread_v3__matd3__1__1800000000"
+    assert sorted(os.listdir(tmp_path / "runs")) == [base, base + "_2"]
+    for name in (base, base + "_2"):
+        with open(tmp_path / "runs" / name / "eval.csv") as f:
+            assert [line.split(",")[0] for line in f.readlines()] == ["global_step", "150"]

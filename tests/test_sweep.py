@@ -1,0 +1,146 @@
+"""The sweep runner (tools/sweep.py): finished means the whole budget; interrupts keep checkpoints;
+reruns resume and extend runs to the same numbers as uninterrupted ones."""
+import glob
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+from helpers import ROOT, TINY
+
+sys.path.insert(0, os.path.join(ROOT, "tools"))
+import report  # noqa: E402
+import sweep  # noqa: E402
+
+ENV = "simple_speaker_listener_v4"
+LONG = ["--total-timesteps", "900", "--learning-starts", "64", "--batch-size", "32", "--buffer-size", "2000",
+        "--eval-every", "150", "--eval-episodes", "1"]
+
+
+def write_sweep(path, out, seeds, flags=TINY):
+    path.write_text(json.dumps({"out": str(out), "algorithms": {"matd3": ["matd3.py"]}, "env_ids": [ENV],
+                                "seeds": seeds, "flags": flags}))
+    return str(path)
+
+
+def eval_csv(run_dir):
+    paths = glob.glob(os.path.join(run_dir, "runs", "*", "eval.csv"))
+    assert len(paths) == 1, paths
+    with open(paths[0]) as f:
+        return f.read()
+
+
+def processes_mentioning(text):
+    """PIDs of live processes whose command line contains `text`."""
+    pids = []
+    for cmdline in glob.glob("/proc/[0-9]*/cmdline"):
+        try:
+            with open(cmdline, "rb") as f:
+                if text.encode() in f.read():
+                    pids.append(int(cmdline.split("/")[2]))
+        except OSError:
+            pass
+    return pids
+
+
+def test_sweep_runs_skips_finished_and_replaces_stale_folders(tmp_path, capsys):
+    scratch = ["--scratch", str(tmp_path / "scratch")]
+    path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1])
+    assert sweep.main([path, "--workers", "1", *scratch]) == 0
+    seed1 = tmp_path / "out" / ENV / "matd3" / "seed1"
+    assert (seed1 / "DONE").read_text().endswith("300 steps\n") and (seed1 / "mechanisms.csv").exists()
+    command = json.loads((seed1 / "flags.json").read_text())["command"]
+    assert command[0] == "matd3.py" and "--seed" in command and "--checkpoint-buffer" in command
+    assert not glob.glob(str(seed1 / "runs" / "*" / "checkpoint.pt"))  # checkpoints stay in the scratch folder
+    assert glob.glob(str(tmp_path / "scratch" / ENV / "matd3" / "seed1-*" / "runs" / "*" / "checkpoint.pt"))
+    done_mtime = (seed1 / "DONE").stat().st_mtime_ns
+    # seed 2 has a stale folder with partial output and no DONE
+    path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1, 2])
+    seed2 = tmp_path / "out" / ENV / "matd3" / "seed2"
+    (seed2 / "runs" / "stale").mkdir(parents=True)
+    capsys.readouterr()
+    assert sweep.main([path, "--dry-run", *scratch]) == 0
+    out = capsys.readouterr().out
+    assert "1 finished, 0 running, 1 to run" in out and "seed2: from step 0 to 300" in out
+    assert "ETA unknown" not in out  # measured from the finished run
+    assert sweep.main([path, "--workers", "2", *scratch]) == 0
+    assert (seed2 / "DONE").exists() and not (seed2 / "runs" / "stale").exists()
+    assert (seed1 / "DONE").stat().st_mtime_ns == done_mtime  # the finished run was skipped
+    assert len(report.load_runs([str(tmp_path / "out")])[(ENV, "matd3")]) == 2
+
+
+def test_unfinished_run_is_not_done(tmp_path):
+    """A run whose training exited 0 but whose eval.csv stops short of the budget is not published."""
+    path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1])
+    assert sweep.main([path, "--scratch", str(tmp_path / "s")]) == 0
+    run = sweep.plan(sweep.load_sweep(path), str(tmp_path / "out"), str(tmp_path / "s"))[0]
+    assert run.finished()
+    with open(glob.glob(os.path.join(run.out_dir, "runs", "*", "eval.csv"))[0]) as f:
+        lines = f.readlines()
+    with open(glob.glob(os.path.join(run.out_dir, "runs", "*", "eval.csv"))[0], "w") as f:
+        f.writelines(lines[:-1])  # as if it had stopped at step 150 of 300
+    assert not run.finished()
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_interrupted_sweep_keeps_checkpoints_and_resumes_exactly(signum, tmp_path):
+    a = write_sweep(tmp_path / "a.json", tmp_path / "a", [1], LONG)
+    assert sweep.main([a, "--scratch", str(tmp_path / "sa"), "--checkpoint-every", "300"]) == 0
+    b = write_sweep(tmp_path / "b.json", tmp_path / "b", [1], LONG)
+    cmd = [sys.executable, os.path.join(ROOT, "tools", "sweep.py"), b, "--scratch", str(tmp_path / "sb"),
+           "--checkpoint-every", "300"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    log = []
+    while time.time() < deadline:
+        log = glob.glob(str(tmp_path / "sb" / ENV / "matd3" / "seed1-*" / "stdout.log"))
+        if log and "step=450" in open(log[0]).read():
+            break
+        time.sleep(0.1)
+    proc.send_signal(signum)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signum and "Traceback" not in err, out + err
+    assert "interrupted" in out
+    work = os.path.dirname(log[0])
+    assert processes_mentioning(work) == []  # no orphaned training
+    assert "stopped at step" in open(log[0]).read()  # it wrote its checkpoint on the forwarded signal
+    seed1 = tmp_path / "b" / ENV / "matd3" / "seed1"
+    assert not (seed1 / "DONE").exists()
+    assert sweep.main([b, "--scratch", str(tmp_path / "sb"), "--dry-run"]) == 0
+    assert sweep.main([b, "--scratch", str(tmp_path / "sb"), "--checkpoint-every", "300"]) == 0
+    assert "resuming" in open(log[0]).read()
+    assert eval_csv(seed1) == eval_csv(tmp_path / "a" / ENV / "matd3" / "seed1")
+
+
+def test_raised_budget_extends_finished_runs(tmp_path, capsys):
+    scratch = ["--scratch", str(tmp_path / "s")]
+    path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1], TINY)  # 300 steps
+    assert sweep.main([path, *scratch]) == 0
+    seed1 = tmp_path / "out" / ENV / "matd3" / "seed1"
+    short = eval_csv(seed1)
+    longer = TINY[:1] + ["450"] + TINY[2:]
+    path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1], longer)
+    capsys.readouterr()
+    assert sweep.main([path, "--dry-run", *scratch]) == 0
+    assert "seed1: resume from step 300 to 450" in capsys.readouterr().out
+    assert sweep.main([path, *scratch]) == 0
+    extended = eval_csv(seed1)
+    assert extended.startswith(short) and (seed1 / "DONE").read_text().endswith("450 steps\n")
+    fresh = write_sweep(tmp_path / "fresh.json", tmp_path / "fresh", [1], longer)
+    assert sweep.main([fresh, "--scratch", str(tmp_path / "s2")]) == 0
+    assert extended == eval_csv(tmp_path / "fresh" / ENV / "matd3" / "seed1")
+    # a sweep file with other flags for the same out folder never overwrites what is finished
+    other = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1], longer + ["--gamma", "0.9"])
+    with pytest.raises(SystemExit, match="other flags"):
+        sweep.main([other, *scratch])
+    assert eval_csv(seed1) == extended
+
+
+def test_bad_sweep_flags(tmp_path):
+    path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1])
+    for argv, expected in ((["--workers", "0"], "--workers"), (["--checkpoint-every", "0"], "--checkpoint-every")):
+        with pytest.raises(SystemExit, match=expected):
+            sweep.main([path, *argv])
