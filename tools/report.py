@@ -3,32 +3,93 @@
     python tools/report.py results/paper_first --out results/paper_first/report
 
 Reads every finished run (`DONE`) under the folders: `<env_id>/<label>/seed<k>/runs/*/eval.csv`
-(and `mechanisms.csv` for the AEP noise). Per task and algorithm, over seeds:
+(and `mechanisms.csv` for the AEP noise). Per run, three numbers:
 
 - final: mean of the evaluations in the last 20% of the run (the paper's Table 10 form);
 - best smoothed: the maximum, over the run, of the mean of 10 consecutive evaluations (our reading
   of Table 9's "average maximum cumulative reward after convergence"; fewer evaluations: all);
-- last-20% std: the standard deviation of the evaluations in the last 20% (Table 7's form);
+- last-20% std: the standard deviation of the evaluations in the last 20% (Table 7's form).
 
-each as mean +- std over seeds with a 95% percentile-bootstrap interval over seeds
-(scipy.stats.bootstrap, 10,000 resamples). Relative improvement = 100 * (A - B) / |B| on the
-final performance, as the paper computes it, with a two-sample bootstrap interval; its
-interquartile mean across tasks is scipy.stats.trim_mean(.., 0.25). Both return scales are
-reported; for `paper_return` the paper's own Table 9 and Table 10 numbers stand beside ours.
+Statistics, chosen for the few seeds (typically 3) that a reproduction can afford; the method
+behind every interval is written under its table:
+
+- Per task and algorithm: mean over seeds, sample std over seeds (ddof 1), and a 95% Student-t
+  interval, mean +- t(0.975, n - 1) * s / sqrt(n) (scipy.stats.t). A percentile bootstrap over
+  seeds is far too narrow with 3 seeds (Agarwal et al. 2021, "Deep RL at the edge of the
+  statistical precipice": with 3 runs bootstrap CIs underestimate the true 95% CIs), so it is
+  used only where a group has at least BOOTSTRAP_MIN_RUNS = 10 runs (scipy.stats.bootstrap,
+  percentile, 10,000 resamples). One seed: no std and no interval ("n/a"). Every table shows the
+  per-seed values beside the mean, so that a reader can judge 3 numbers without an interval model.
+- Relative improvement over MATD3 / MADDPG keeps the paper's formula on final performance,
+  100 * (mean A - mean B) / |mean B|. Its interval is the Welch t-interval of mean A - mean B
+  (Welch-Satterthwaite degrees of freedom) divided by |mean B|. That ignores the uncertainty of
+  mean B in the denominator: it is the exact interval of the difference, expressed in units of
+  the baseline's mean. We chose it over a delta-method or Fieller interval for that plainness; the
+  delta method differs by a term ((mean A / mean B)^2 - 1) * Var(mean B) / B^2 in the variance,
+  small because the baselines' means are known to 0.9-2.4% of |B| here: on results/paper_first our
+  interval is 0.87 to 1.23 times the delta-method width (narrower where A is further from zero
+  than B, wider where nearer). The Welch interval of the raw difference A - B is reported
+  beside it. With both groups at >= 10 runs both use a two-sample percentile bootstrap instead;
+  with a single seed in either group there is no interval.
+- Learning curves: mean over seeds at each evaluation, shaded with the same per-evaluation
+  interval (Student-t under 10 seeds, percentile bootstrap from 10; none for one seed).
+- Across tasks: a normalised score per run, (final team_return - random) / (best - random) with
+  the per-task references of REFERENCES below (random = 0, best reference = 1), and per algorithm
+  the interquartile mean of all its runs on all its tasks together (scipy.stats.trim_mean(x,
+  0.25)) with a 95% stratified percentile bootstrap: 10,000 resamples, each drawing the seeds of
+  every task independently with replacement (rliable, Agarwal et al. 2021; marl-eval, Gorsane et
+  al. 2022). This aggregate keeps its bootstrap even under 10 runs, since no t-interval exists
+  for an IQM, and the report says how many runs it rests on and warns when they are fewer than
+  10. The normalisation is the same on the paper_return scale (an affine map of team_return per
+  task), so it is computed once, on team_return. Tasks without references are left out (named).
+  The earlier report's IQM of the relative improvements across tasks is dropped: over 2 or 3
+  tasks trim_mean(.., 0.25) trims nothing, so it was their plain mean, with no interval.
+
+References (REFERENCES): random = the mean team return of uniform random actions in each agent's
+action box, 1000 episodes, seed 0 (measure_random_reference; for simple_spread_multigoal it
+reproduces README / benchmarks/multigoal_reference.py, -76.99). Best = for
+simple_speaker_listener_v4 and simple_spread_v3 the best final mean over seeds among the
+algorithms of the first full reproduction (MATD3 in results/paper_first, 3 seeds, frozen here so
+that the scale does not move as runs are added; later runs may score above 1), for
+simple_spread_multigoal, which has no learned runs yet, the README's scripted policy (-38.68).
+
+Wording: counts are singular or plural as they should be ("1 seed", "3 seeds", "1 task").
+Both return scales are reported; for `paper_return` the paper's own Table 9 and Table 10 numbers
+stand beside ours.
 """
 import argparse
 import csv
 import glob
 import os
+import re
 import sys
 from collections import defaultdict
 
 import numpy as np
 from scipy import stats
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FINAL_FRACTION = 0.2
 SMOOTH_WINDOW = 10
 BASELINES = ("matd3", "maddpg")
+BOOTSTRAP_MIN_RUNS = 10  # per group; fewer: Student-t / Welch
+N_RESAMPLES = 10_000
+CONFIDENCE = 0.95
+# Per task, team_return scale: the score 0 (random) and 1 (best) of the normalised score, with sources.
+REFERENCES = {
+    "simple_speaker_listener_v4": {
+        "random": (-72.673, "uniform random actions, 1000 episodes, seed 0 (measure_random_reference)"),
+        "best": (-13.038, "MATD3 final mean over 3 seeds, results/paper_first (best algorithm there)"),
+    },
+    "simple_spread_v3": {
+        "random": (-75.046, "uniform random actions, 1000 episodes, seed 0 (measure_random_reference)"),
+        "best": (-48.447, "MATD3 final mean over 3 seeds, results/paper_first (best algorithm there)"),
+    },
+    "simple_spread_multigoal": {
+        "random": (-76.986, "uniform random actions, 1000 episodes, seed 0 (README, benchmarks/multigoal_reference.py)"),
+        "best": (-38.68, "scripted policy, agent i steers to landmark i (README, benchmarks/multigoal_reference.py)"),
+    },
+}
 # Wang et al. 2025, Table 9 (average maximum cumulative reward after convergence) and Table 10
 # (final mean +- std over the last 1e5 steps; the text lost the minus signs, restored here).
 PAPER_TABLE9 = {
@@ -41,6 +102,12 @@ PAPER_TABLE10 = {
     "simple_spread_v3": {"matd3_ahd": (-82.331, 2.115), "matd3": (-73.764, 2.966), "maddpg": (-85.322, 2.389)},
     "simple_spread_multigoal": {"matd3_ahd": (-82.337, 2.123), "matd3": (-73.764, 2.966), "maddpg": (-85.322, 2.389)},
 }
+NAN_CI = (float("nan"), float("nan"))
+
+
+def plural(n, word):
+    """'1 seed', '3 seeds'."""
+    return f"{n} {word}" if n == 1 else f"{n} {word}s"
 
 
 def read_csv(path):
@@ -48,8 +115,14 @@ def read_csv(path):
         return list(csv.DictReader(f))
 
 
+def seed_number(name):
+    m = re.search(r"(\d+)$", name)
+    return int(m.group(1)) if m else -1
+
+
 def load_runs(folders):
-    """{(env_id, label): [{"steps": array, "team_return": array, ..., "mech": rows}, ...]} of finished runs."""
+    """{(env_id, label): [{"seed": "seed1", "steps": array, "team_return": array, ..., "mech": rows}, ...]}
+    of finished runs, in seed order."""
     runs = defaultdict(list)
     for folder in folders:
         for done in sorted(glob.glob(os.path.join(folder, "*", "*", "seed*", "DONE"))):
@@ -67,6 +140,8 @@ def load_runs(folders):
             mech = os.path.join(run_dir, "mechanisms.csv")
             run["mech"] = read_csv(mech) if os.path.exists(mech) else []
             runs[(env_id, label)].append(run)
+    for seeds in runs.values():
+        seeds.sort(key=lambda s: seed_number(s["seed"]))
     return runs
 
 
@@ -88,35 +163,141 @@ def best_smoothed(values):
 METRICS = {"final": final_performance, "best smoothed": best_smoothed, "last-20% std": final_std}
 
 
-def bootstrap_ci(x, statistic=np.mean):
-    """95% percentile bootstrap over seeds; (nan, nan) with fewer than 2 seeds or no spread."""
+# --- intervals -------------------------------------------------------------------------------
+
+def uses_bootstrap(*ns):
+    return min(ns) >= BOOTSTRAP_MIN_RUNS
+
+
+def t_interval(x):
+    """95% Student-t interval of the mean, mean +- t(0.975, n - 1) s / sqrt(n); nan with one value."""
     x = np.asarray(x, dtype=float)
-    if len(x) < 2:
-        return np.nan, np.nan
+    n = len(x)
+    if n < 2:
+        return NAN_CI
+    half = stats.t.ppf(0.5 + CONFIDENCE / 2, n - 1) * np.std(x, ddof=1) / np.sqrt(n)
+    return float(x.mean() - half), float(x.mean() + half)
+
+
+def bootstrap_interval(x):
+    """95% percentile bootstrap interval of the mean (only used with >= BOOTSTRAP_MIN_RUNS values)."""
+    x = np.asarray(x, dtype=float)
     if np.all(x == x[0]):
         return float(x[0]), float(x[0])
-    res = stats.bootstrap((x,), statistic, confidence_level=0.95, n_resamples=10_000, method="percentile",
+    res = stats.bootstrap((x,), np.mean, confidence_level=CONFIDENCE, n_resamples=N_RESAMPLES, method="percentile",
                           random_state=np.random.default_rng(0))
     return float(res.confidence_interval.low), float(res.confidence_interval.high)
 
 
-def relative_improvement(a, b):
-    """100 * (mean a - mean b) / |mean b| with a two-sample 95% percentile bootstrap interval."""
+def mean_interval(x):
+    """(low, high), method: 'bootstrap' with >= 10 values, 't' with 2-9, 'none' with one."""
+    n = len(x)
+    if n < 2:
+        return NAN_CI, "none"
+    if uses_bootstrap(n):
+        return bootstrap_interval(x), "bootstrap"
+    return t_interval(x), "t"
+
+
+def welch(a, b):
+    """mean a - mean b, its 95% Welch t-interval and the Welch-Satterthwaite degrees of freedom."""
     a, b = np.asarray(a, float), np.asarray(b, float)
-    point = 100.0 * (a.mean() - b.mean()) / abs(b.mean())
+    diff = float(a.mean() - b.mean())
     if len(a) < 2 or len(b) < 2:
-        return point, (np.nan, np.nan)
+        return diff, NAN_CI, float("nan")
+    va, vb = np.var(a, ddof=1) / len(a), np.var(b, ddof=1) / len(b)
+    se = np.sqrt(va + vb)
+    if se == 0:
+        return diff, (diff, diff), float("inf")
+    dof = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1))
+    half = stats.t.ppf(0.5 + CONFIDENCE / 2, dof) * se
+    return diff, (diff - half, diff + half), float(dof)
 
-    def stat(x, y, axis=-1):
-        return 100.0 * (x.mean(axis) - y.mean(axis)) / np.abs(y.mean(axis))
 
-    res = stats.bootstrap((a, b), stat, confidence_level=0.95, n_resamples=10_000, method="percentile",
-                          vectorized=True, paired=False, random_state=np.random.default_rng(0))
-    return float(point), (float(res.confidence_interval.low), float(res.confidence_interval.high))
+def two_sample_bootstrap(a, b, statistic):
+    res = stats.bootstrap((a, b), statistic, confidence_level=CONFIDENCE, n_resamples=N_RESAMPLES,
+                          method="percentile", vectorized=True, paired=False, random_state=np.random.default_rng(0))
+    return float(res.confidence_interval.low), float(res.confidence_interval.high)
 
+
+def difference(a, b):
+    """(mean a - mean b, (low, high), method, dof): Welch under 10 runs a group, bootstrap from 10."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    diff, ci, dof = welch(a, b)
+    if len(a) < 2 or len(b) < 2:
+        return diff, NAN_CI, "none", dof
+    if uses_bootstrap(len(a), len(b)) and not (np.all(a == a[0]) and np.all(b == b[0])):
+        ci = two_sample_bootstrap(a, b, lambda x, y, axis=-1: x.mean(axis) - y.mean(axis))
+        return diff, ci, "bootstrap", dof
+    return diff, ci, "welch", dof
+
+
+def relative_improvement(a, b):
+    """100 * (mean a - mean b) / |mean b| (the paper's formula), its 95% interval and the method.
+
+    Interval: Welch's interval of mean a - mean b divided by |mean b| (B's own uncertainty in the
+    denominator ignored); with >= 10 runs in both groups a two-sample percentile bootstrap."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    scale = 100.0 / abs(b.mean())
+    diff, ci, method, _ = difference(a, b)
+    if method == "bootstrap":
+        ci = two_sample_bootstrap(a, b, lambda x, y, axis=-1: 100.0 * (x.mean(axis) - y.mean(axis)) / np.abs(y.mean(axis)))
+    elif method == "welch":
+        ci = (ci[0] * scale, ci[1] * scale)
+    return float(diff * scale), ci, method
+
+
+# --- across tasks ----------------------------------------------------------------------------
+
+def normalised_score(values, env):
+    """(x - random) / (best - random) with the task's REFERENCES (team_return scale)."""
+    random_ref, best_ref = REFERENCES[env]["random"][0], REFERENCES[env]["best"][0]
+    return (np.asarray(values, float) - random_ref) / (best_ref - random_ref)
+
+
+def iqm(x):
+    return float(stats.trim_mean(np.asarray(x, float), 0.25))
+
+
+def stratified_bootstrap_iqm(groups, n_resamples=N_RESAMPLES, seed=0):
+    """IQM of all values of all groups (tasks) together and its 95% stratified percentile bootstrap
+    interval: each resample redraws every group's values, with replacement, within that group."""
+    groups = [np.asarray(g, float) for g in groups]
+    point = iqm(np.concatenate(groups))
+    rng = np.random.default_rng(seed)
+    resampled = np.concatenate([g[rng.integers(0, len(g), (n_resamples, len(g)))] for g in groups], axis=1)
+    boot = stats.trim_mean(resampled, 0.25, axis=1)
+    low, high = np.percentile(boot, [100 * (1 - CONFIDENCE) / 2, 100 * (1 + CONFIDENCE) / 2])
+    return point, (float(low), float(high))
+
+
+def measure_random_reference(env_id, episodes=1000, seed=0):
+    """Mean team return (sum over steps and agents) of uniform random actions in each agent's box.
+
+    python -c "import sys; sys.path[:0] = ['tools']; import report; print(report.measure_random_reference('simple_spread_v3'))"
+    """
+    sys.path[:0] = [p for p in (ROOT,) if p not in sys.path]
+    import maddpg  # torch and mpe2: only here
+
+    env = maddpg.make_env(env_id)
+    rng = np.random.default_rng(seed)
+    env.reset(seed=seed)
+    returns = []
+    for _ in range(episodes):
+        env.reset()
+        ret = 0.0
+        while env.agents:
+            act = {a: rng.uniform(env.action_space(a).low, env.action_space(a).high).astype(np.float32) for a in env.agents}
+            _, rew, _, _, _ = env.step(act)
+            ret += sum(rew.values())
+        returns.append(ret)
+    return float(np.mean(returns))
+
+
+# --- tables ----------------------------------------------------------------------------------
 
 def summarise(runs, scale):
-    """{(env, label): {metric: (per-seed values, mean, std, ci)}} for one return scale."""
+    """{(env, label): {metric: {"values", "seeds", "mean", "std", "ci", "method"}}} for one return scale."""
     table = {}
     for key, seeds in runs.items():
         seeds = [s for s in seeds if scale in s]
@@ -126,7 +307,9 @@ def summarise(runs, scale):
         for name, fn in METRICS.items():
             vals = np.array([fn(s[scale]) for s in seeds])
             std = float(np.std(vals, ddof=1)) if len(vals) > 1 else float("nan")  # one seed: no spread
-            table[key][name] = (vals, float(vals.mean()), std, bootstrap_ci(vals))
+            ci, method = mean_interval(vals)
+            table[key][name] = {"values": vals, "seeds": [s["seed"] for s in seeds], "mean": float(vals.mean()),
+                                "std": std, "ci": ci, "method": method}
     return table
 
 
@@ -134,9 +317,139 @@ def fmt(x, digits=2):
     return "n/a" if x is None or not np.isfinite(x) else f"{x:.{digits}f}"
 
 
-def fmt_ci(ci):
-    return "n/a" if not np.all(np.isfinite(ci)) else f"[{ci[0]:.2f}, {ci[1]:.2f}]"
+def fmt_ci(ci, digits=2):
+    return "n/a" if not np.all(np.isfinite(ci)) else f"[{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]"
 
+
+def fmt_seeds(seeds, values):
+    return ", ".join(f"s{seed_number(s)} {v:.2f}" for s, v in zip(seeds, values))
+
+
+def join_numbers(ns):
+    ns = sorted(set(ns))
+    return ", ".join(str(n) for n in ns[:-1]) + (" and " if len(ns) > 1 else "") + str(ns[-1])
+
+
+def interval_note(ns, what="seeds"):
+    """The method line under a per-task table, from the number of seeds of each row."""
+    t_ns = [n for n in ns if 2 <= n < BOOTSTRAP_MIN_RUNS]
+    boot_ns = [n for n in ns if n >= BOOTSTRAP_MIN_RUNS]
+    parts = []
+    if t_ns:
+        dofs = join_numbers([n - 1 for n in t_ns])
+        parts.append(f"95% Student-t interval over {what} (n = {join_numbers(t_ns)}), mean +- t(0.975, n - 1) * s / sqrt(n) "
+                     f"with {dofs} degrees of freedom")
+    if boot_ns:
+        parts.append(f"95% percentile bootstrap over {what} (n = {join_numbers(boot_ns)}; used only with at least "
+                     f"{BOOTSTRAP_MIN_RUNS} runs; scipy.stats.bootstrap, {N_RESAMPLES:,} resamples)")
+    if 1 in ns:
+        parts.append("rows with one seed: no std and no interval")
+    return "Intervals: " + "; ".join(parts) + ". std: sample standard deviation over seeds (n - 1)."
+
+
+def difference_note(methods):
+    parts = []
+    if "welch" in methods:
+        parts.append("95% Welch t-interval of mean A - mean B (Welch-Satterthwaite degrees of freedom, shown as dof); "
+                     "the relative interval is that interval times 100 / |mean B|, which ignores the uncertainty of "
+                     "mean B in the denominator")
+    if "bootstrap" in methods:
+        parts.append(f"where both groups have at least {BOOTSTRAP_MIN_RUNS} runs: two-sample 95% percentile bootstrap "
+                     f"({N_RESAMPLES:,} resamples) of the same statistic")
+    if "none" in methods:
+        parts.append("n/a where either group has one seed")
+    return "Intervals: " + "; ".join(parts) + "." if parts else ""
+
+
+def metric_table(table, name, scale):
+    header = f"| task | algorithm | seeds | {name}: mean +- std | 95% CI | per seed |"
+    if scale == "paper_return" and name == "final":
+        header += " paper Table 10 (mean +- std) |"
+    if scale == "paper_return" and name == "best smoothed":
+        header += " paper Table 9 |"
+    lines = [header, "|" + "---|" * (header.count("|") - 1)]
+    for (env, label), m in sorted(table.items()):
+        s = m[name]
+        spread = f"+- {fmt(s['std'])}" if len(s["values"]) > 1 else "(one seed)"
+        lines.append(f"| {env} | {label} | {len(s['values'])} | {fmt(s['mean'])} {spread} | {fmt_ci(s['ci'])} | "
+                     f"{fmt_seeds(s['seeds'], s['values'])} |")
+        if scale == "paper_return" and name == "final":
+            t10 = PAPER_TABLE10.get(env, {}).get(label)
+            lines[-1] += f" {'n/a' if t10 is None else f'{t10[0]:.2f} +- {t10[1]:.2f}'} |"
+        if scale == "paper_return" and name == "best smoothed":
+            lines[-1] += f" {fmt(PAPER_TABLE9.get(env, {}).get(label))} |"
+    lines += ["", interval_note([len(m[name]["values"]) for m in table.values()]), ""]
+    return lines
+
+
+def improvement_table(table, scale):
+    lines = [f"Improvement of the final {scale} over the baselines: relative, 100 * (mean A - mean B) / |mean B| "
+             "(the paper's formula), and the raw difference mean A - mean B:", ""]
+    header = "| task | algorithm |" + "".join(f" vs {b}: relative [95% CI] | vs {b}: A - B [95% CI] |" for b in BASELINES)
+    lines += [header, "|" + "---|" * (header.count("|") - 1)]
+    methods = set()
+    for (env, label), m in sorted(table.items()):
+        cells = []
+        for base in BASELINES:
+            if (env, base) in table and base != label:
+                a, b = m["final"]["values"], table[(env, base)]["final"]["values"]
+                point, rel_ci, method = relative_improvement(a, b)
+                diff, diff_ci, _, dof = difference(a, b)
+                methods.add(method)
+                dof_text = f" (dof {dof:.1f})" if method == "welch" and np.isfinite(dof) else ""
+                cells += [f"{point:+.1f}% {fmt_ci(rel_ci, 1)}", f"{diff:+.2f} {fmt_ci(diff_ci)}{dof_text}"]
+            else:
+                cells += ["", ""]
+        if any(cells):
+            lines.append(f"| {env} | {label} | " + " | ".join(cells) + " |")
+    lines += ["", difference_note(methods), ""]
+    return lines
+
+
+def across_tasks(runs):
+    """The normalised-score IQM section (team_return), or [] without any task that has references."""
+    table = summarise(runs, "team_return")
+    envs = sorted({env for env, _ in table})
+    known, unknown = [e for e in envs if e in REFERENCES], [e for e in envs if e not in REFERENCES]
+    if not known:
+        return []
+    lines = ["## Across tasks: normalised final team_return", "",
+             "Normalised score per run = (final team_return - random) / (best - random), per task:", "",
+             "| task | random (score 0) | source | best reference (score 1) | source |", "|---|---|---|---|---|"]
+    for env in known:
+        (r, r_src), (b, b_src) = REFERENCES[env]["random"], REFERENCES[env]["best"]
+        lines.append(f"| {env} | {r:.2f} | {r_src} | {b:.2f} | {b_src} |")
+    lines += ["", "| algorithm | rests on | IQM of normalised scores [95% CI] | per task: mean (per seed) |",
+              "|---|---|---|---|"]
+    few = []
+    labels = sorted({label for env, label in table if env in REFERENCES})
+    for label in labels:
+        tasks = [e for e in known if (e, label) in table]
+        groups = [normalised_score(table[(e, label)]["final"]["values"], e) for e in tasks]
+        point, ci = stratified_bootstrap_iqm(groups)
+        n_runs = sum(len(g) for g in groups)
+        if n_runs < BOOTSTRAP_MIN_RUNS:
+            few.append(label)
+        per_task = "; ".join(f"{e} {g.mean():.2f} ({fmt_seeds(table[(e, label)]['final']['seeds'], g)})"
+                             for e, g in zip(tasks, groups))
+        ci_text = "n/a (one seed per task)" if max(len(g) for g in groups) == 1 else fmt_ci(ci)
+        lines.append(f"| {label} | {plural(n_runs, 'run')}, {plural(len(tasks), 'task')} | {point:.2f} {ci_text} | "
+                     f"{per_task} |")
+    lines += ["", "IQM: scipy.stats.trim_mean(scores, 0.25) over all runs of all the algorithm's tasks together "
+              f"('rests on': how many runs, of how many tasks). Interval: 95% stratified percentile bootstrap, {N_RESAMPLES:,} "
+              "resamples, each redrawing the seeds within every task independently, with replacement (rliable, "
+              "marl-eval). Compare only rows with the same tasks. The scores are the same on the paper_return scale "
+              "(an affine map of team_return per task)."]
+    if few:
+        who = "Every row rests on" if len(few) == len(labels) else f"{', '.join(few)} rest on"
+        lines[-1] += (f" {who} fewer than {BOOTSTRAP_MIN_RUNS} runs, where percentile bootstrap intervals "
+                      "are too narrow (Agarwal et al. 2021); read those intervals as lower bounds on the uncertainty.")
+    if unknown:
+        lines[-1] += f" Left out, no references: {', '.join(unknown)}."
+    return lines + [""]
+
+
+# --- figures ---------------------------------------------------------------------------------
 
 def panels(n, height):
     """A row of n matplotlib panels (headless backend)."""
@@ -164,10 +477,25 @@ def save(fig, path):
     plt.close(fig)
 
 
+def curve_band(data):
+    """Per-evaluation 95% interval of the mean over seeds (rows): Student-t under 10 seeds, else bootstrap."""
+    n = len(data)
+    mean = data.mean(0)
+    if uses_bootstrap(n):
+        res = stats.bootstrap((data,), np.mean, axis=0, confidence_level=CONFIDENCE, n_resamples=2000,
+                              method="percentile", random_state=np.random.default_rng(0))
+        low, high = res.confidence_interval
+        return np.where(np.isfinite(low), low, mean), np.where(np.isfinite(high), high, mean)
+    half = stats.t.ppf(0.5 + CONFIDENCE / 2, n - 1) * data.std(0, ddof=1) / np.sqrt(n)
+    return mean - half, mean + half
+
+
 def curve_figure(runs, scale, path):
+    """Learning curves per task; returns the seed counts drawn (empty: no figure)."""
     envs = sorted({e for (e, _), seeds in runs.items() if any(scale in s for s in seeds)})
     if not envs:
-        return False
+        return []
+    counts = []
     fig, axes = panels(len(envs), 4)
     for ax, env in zip(axes, envs):
         for (e, label), seeds in sorted(runs.items()):
@@ -176,16 +504,26 @@ def curve_figure(runs, scale, path):
                 continue
             n = min(len(s["steps"]) for s in seeds)
             steps, data = seeds[0]["steps"][:n], np.stack([s[scale][:n] for s in seeds])
-            mean = data.mean(0)
-            ax.plot(steps, mean, label=f"{label} ({len(seeds)} seeds)")
+            (line,) = ax.plot(steps, data.mean(0), label=f"{label} ({plural(len(seeds), 'seed')})")
+            counts.append(len(seeds))
             if len(seeds) > 1:
-                res = stats.bootstrap((data,), np.mean, axis=0, confidence_level=0.95, n_resamples=2000,
-                                      method="percentile", random_state=np.random.default_rng(0))
-                low, high = res.confidence_interval
-                ax.fill_between(steps, np.where(np.isfinite(low), low, mean), np.where(np.isfinite(high), high, mean), alpha=0.2)
+                ax.fill_between(steps, *curve_band(data), color=line.get_color(), alpha=0.2)
         finish(ax, env, "env steps", scale)
     save(fig, path)
-    return True
+    return counts
+
+
+def curve_note(counts):
+    parts = []
+    t_ns = [n for n in counts if 2 <= n < BOOTSTRAP_MIN_RUNS]
+    boot_ns = [n for n in counts if n >= BOOTSTRAP_MIN_RUNS]
+    if t_ns:
+        parts.append(f"95% Student-t interval over seeds (n = {join_numbers(t_ns)})")
+    if boot_ns:
+        parts.append(f"95% percentile bootstrap over seeds (n = {join_numbers(boot_ns)}, 2,000 resamples)")
+    if 1 in counts:
+        parts.append("none for one seed")
+    return "Mean over seeds; shaded, at each evaluation: " + "; ".join(parts) + "."
 
 
 def noise_figure(runs, path):
@@ -202,7 +540,8 @@ def noise_figure(runs, path):
         for agent, by_step in sorted(per_agent.items()):
             steps = sorted(by_step)
             ax.plot(steps, [np.mean(by_step[t]) for t in steps], label=agent)
-        finish(ax, f"{env} / {label}: AEP sigma", "env steps", "noise std (mean over seeds)")
+        finish(ax, f"{env} / {label}: AEP sigma ({plural(len(runs[(env, label)]), 'seed')})", "env steps",
+               "noise std (mean over seeds)")
     save(fig, path)
     return True
 
@@ -223,41 +562,13 @@ def write_report(folders, out):
         if not table:
             continue
         lines += [f"## {scale}", ""]
-        header = "| task | algorithm | final (mean +- std) | 95% CI | best smoothed | 95% CI | last-20% std | 95% CI |"
-        if scale == "paper_return":
-            header += " paper Table 9 | paper Table 10 |"
-        lines += [header, "|" + "---|" * (header.count("|") - 1)]
-        for (env, label), m in sorted(table.items()):
-            f, b, s = m["final"], m["best smoothed"], m["last-20% std"]
-            row = (f"| {env} | {label} | {fmt(f[1])} +- {fmt(f[2])} | {fmt_ci(f[3])} | {fmt(b[1])} | {fmt_ci(b[3])} | "
-                   f"{fmt(s[1])} | {fmt_ci(s[3])} |")
-            if scale == "paper_return":
-                t9 = PAPER_TABLE9.get(env, {}).get(label)
-                t10 = PAPER_TABLE10.get(env, {}).get(label)
-                row += f" {fmt(t9)} | {'n/a' if t10 is None else f'{t10[0]:.2f} +- {t10[1]:.2f}'} |"
-            lines.append(row)
-        lines.append("")
-        lines += [f"Relative improvement of the final {scale}, 100 * (A - B) / |B|, with its 95% bootstrap interval:", ""]
-        lines += ["| task | algorithm | vs matd3 | vs maddpg |", "|---|---|---|---|"]
-        across = defaultdict(lambda: defaultdict(list))
-        for (env, label), m in sorted(table.items()):
-            cells = []
-            for base in BASELINES:
-                if (env, base) in table and base != label:
-                    point, ci = relative_improvement(m["final"][0], table[(env, base)]["final"][0])
-                    across[label][base].append(point)
-                    cells.append(f"{point:+.1f}% {fmt_ci(ci)}")
-                else:
-                    cells.append("")
-            lines.append(f"| {env} | {label} | {cells[0]} | {cells[1]} |")
-        lines += ["", "Interquartile mean across tasks (scipy.stats.trim_mean, 25%):", ""]
-        for label, by_base in sorted(across.items()):
-            parts = [f"vs {base} {stats.trim_mean(v, 0.25):+.1f}% ({len(v)} tasks)" for base, v in sorted(by_base.items())]
-            lines.append(f"- {label}: " + ", ".join(parts))
-        lines.append("")
-        if curve_figure(runs, scale, os.path.join(out, f"curves_{scale}.png")):
-            lines += [f"![learning curves, {scale}](curves_{scale}.png)", "",
-                      "Mean over seeds, shaded: 95% percentile bootstrap interval over seeds at each evaluation.", ""]
+        for name in METRICS:
+            lines += metric_table(table, name, scale)
+        lines += improvement_table(table, scale)
+        counts = curve_figure(runs, scale, os.path.join(out, f"curves_{scale}.png"))
+        if counts:
+            lines += [f"![learning curves, {scale}](curves_{scale}.png)", "", curve_note(counts), ""]
+    lines += across_tasks(runs)
     if noise_figure(runs, os.path.join(out, "aep_noise.png")):
         lines += ["## AEP noise", "", "![AEP noise std per agent](aep_noise.png)", ""]
     with open(os.path.join(out, "report.md"), "w") as f:

@@ -1,0 +1,196 @@
+"""The report tool (tools/report.py) on tiny synthetic sweeps: its statistics against hand computations."""
+import csv
+import math
+import os
+import re
+import sys
+
+import numpy as np
+import pytest
+from helpers import ROOT
+
+sys.path.insert(0, os.path.join(ROOT, "tools"))
+import report  # noqa: E402
+
+# t(0.975, 2) from a table, so that the n = 3 checks do not lean on scipy's own t
+T975 = {2: 4.302652729749464}
+
+
+def fake_run(root, env, label, seed, returns, paper=True, noise=None):
+    run = root / env / label / f"seed{seed}"
+    (run / "runs" / "x").mkdir(parents=True)
+    with open(run / "runs" / "x" / "eval.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["global_step", "team_return"] + (["paper_return"] if paper else []))
+        for k, r in enumerate(returns):
+            w.writerow([1000 * (k + 1), r] + ([2 * r - 75] if paper else []))
+    if noise is not None:
+        with open(run / "mechanisms.csv", "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["global_step", "tag", "value"])
+            for k, v in enumerate(noise):
+                w.writerow([100 * k, "aep/noise_std_agent0", v])
+    (run / "DONE").write_text("1 s\n")
+
+
+def flat_run(root, env, label, seed, final):
+    """A run whose final performance (mean of the last 20% of its 10 evaluations) is exactly `final`."""
+    fake_run(root, env, label, seed, [final - 30.0] * 8 + [final - 1.0, final + 1.0], paper=False)
+
+
+def report_text(root):
+    with open(report.write_report([str(root)], str(root / "rep"))) as f:
+        return f.read()
+
+
+def test_report_numbers_match_hand_computation(tmp_path):
+    env = "simple_spread_v3"
+    a1 = [-60, -50, -40, -30, -20, -10, -10, -10, -12, -8]  # last 20%: [-12, -8]
+    a2 = [-70, -60, -50, -40, -30, -20, -20, -20, -22, -18]
+    a3 = [-75, -65, -55, -45, -35, -25, -25, -25, -27, -23]
+    b1 = [-80, -70, -60, -50, -40, -30, -30, -30, -32, -28]
+    b2 = [-90, -80, -70, -60, -50, -40, -40, -40, -42, -38]
+    fake_run(tmp_path, env, "matd3_ahd", 1, a1, noise=[0.2, 0.15, 0.1])
+    fake_run(tmp_path, env, "matd3_ahd", 2, a2, noise=[0.2, 0.18, 0.12])
+    fake_run(tmp_path, env, "matd3_ahd", 3, a3, noise=[0.2, 0.17, 0.11])
+    fake_run(tmp_path, env, "matd3", 1, b1)
+    fake_run(tmp_path, env, "matd3", 2, b2)
+    assert report.final_performance(np.array(a1, float)) == pytest.approx(-10.0)
+    assert report.final_std(np.array(a1, float)) == pytest.approx(2.0)
+    assert report.best_smoothed(np.array(a1, float)) == pytest.approx(np.mean(a1))  # 10 evaluations: one window
+    # windows of 10 over a period-4 sequence: sums 38, 39, 42, 41, ...; the best is (2+8+1+5)*2+2+8 = 42
+    assert report.best_smoothed(np.array([1.0, 5.0, 2.0, 8.0] * 5)) == pytest.approx(4.2)
+    runs = report.load_runs([str(tmp_path)])
+    table = report.summarise(runs, "team_return")
+    s = table[(env, "matd3_ahd")]["final"]
+    np.testing.assert_allclose(s["values"], [-10.0, -20.0, -25.0])
+    assert s["seeds"] == ["seed1", "seed2", "seed3"]
+    # Student-t by hand: half-width t(0.975, 2) * s / sqrt(3), s the sample std (n - 1)
+    mean = -55.0 / 3
+    sd = math.sqrt(((-10 - mean) ** 2 + (-20 - mean) ** 2 + (-25 - mean) ** 2) / 2)
+    half = T975[2] * sd / math.sqrt(3)
+    assert s["mean"] == pytest.approx(mean) and s["std"] == pytest.approx(sd)
+    assert s["method"] == "t"
+    np.testing.assert_allclose(s["ci"], [mean - half, mean + half], rtol=1e-9)
+    # the paper's relative improvement, its Welch interval divided by |mean B|
+    a, b = [-10.0, -20.0, -25.0], [-30.0, -40.0]
+    point, ci, method = report.relative_improvement(a, b)
+    assert point == pytest.approx(100 * (mean - -35) / 35) and method == "welch"
+    diff, dci, dmethod, dof = report.difference(a, b)
+    va, vb = sd**2 / 3, 50.0 / 2  # var(b, ddof=1) = 50
+    dof_hand = (va + vb) ** 2 / (va**2 / 2 + vb**2 / 1)
+    assert diff == pytest.approx(mean + 35) and dof == pytest.approx(dof_hand) and dmethod == "welch"
+    from scipy import stats
+
+    t = stats.t.ppf(0.975, dof_hand)
+    np.testing.assert_allclose(dci, [diff - t * math.sqrt(va + vb), diff + t * math.sqrt(va + vb)], rtol=1e-9)
+    np.testing.assert_allclose(ci, [100 * dci[0] / 35, 100 * dci[1] / 35], rtol=1e-9)
+    assert ci[0] <= point <= ci[1]
+    paper = report.summarise(runs, "paper_return")
+    assert paper[(env, "matd3")]["final"]["mean"] == pytest.approx(2 * -35.0 - 75)
+    text = report_text(tmp_path)
+    assert f"{point:+.1f}%" in text and "-132.79" in text  # ours and the paper's Table 9 value
+    assert f"{mean:.2f} +- {sd:.2f} | [{mean - half:.2f}, {mean + half:.2f}] | s1 -10.00, s2 -20.00, s3 -25.00 |" in text
+    assert "95% Student-t interval over seeds (n = 2 and 3)" in text
+    assert "95% Welch t-interval of mean A - mean B" in text and f"(dof {dof_hand:.1f})" in text
+    assert "percentile bootstrap over seeds" not in text  # no group has 10 runs
+    for fig in ("curves_team_return.png", "curves_paper_return.png", "aep_noise.png"):
+        with open(tmp_path / "rep" / fig, "rb") as f:
+            assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+def test_t_interval_by_hand():
+    x = [-12.6, -13.5, -13.0]
+    m, s = np.mean(x), np.std(x, ddof=1)
+    low, high = report.t_interval(x)
+    assert low == pytest.approx(m - T975[2] * s / math.sqrt(3)) and high == pytest.approx(m + T975[2] * s / math.sqrt(3))
+    assert all(math.isnan(v) for v in report.t_interval([1.0]))
+    assert report.mean_interval([1.0])[1] == "none"
+
+
+def test_bootstrap_only_from_ten_seeds(tmp_path):
+    rng = np.random.default_rng(1)
+    nine, ten = rng.normal(size=9), rng.normal(size=10)
+    assert report.mean_interval(nine) == (report.t_interval(nine), "t")
+    ci, method = report.mean_interval(ten)
+    assert method == "bootstrap" and ci != report.t_interval(ten) and ci[0] < ten.mean() < ci[1]
+    assert report.relative_improvement(ten - 5, nine - 5)[2] == "welch"  # one group under 10: Welch
+    assert report.relative_improvement(ten - 5, ten[::-1] - 6)[2] == "bootstrap"
+    env = "simple_speaker_listener_v4"
+    for seed in range(1, 11):
+        flat_run(tmp_path, env, "matd3", seed, -13.0 + 0.1 * seed)
+    for seed in range(1, 4):
+        flat_run(tmp_path, env, "maddpg", seed, -16.0 + 0.2 * seed)
+    text = report_text(tmp_path)
+    assert "95% Student-t interval over seeds (n = 3)" in text
+    assert "95% percentile bootstrap over seeds (n = 10; used only with at least 10 runs" in text
+    assert "Welch t-interval" in text and "two-sample 95% percentile bootstrap" not in text  # 3 vs 10 seeds: Welch
+    assert "shaded, at each evaluation: 95% Student-t interval over seeds (n = 3); 95% percentile bootstrap" in text
+    # per-seed values in seed order, seed10 last
+    assert "s1 -12.90, s2 -12.80, s3 -12.70, s4 -12.60, s5 -12.50, s6 -12.40, s7 -12.30, s8 -12.20, s9 -12.10, s10 -12.00 |" in text
+
+
+def test_one_seed_and_one_task_wording(tmp_path, monkeypatch):
+    env = "simple_spread_v3"
+    flat_run(tmp_path, env, "matd3", 1, -50.0)
+    flat_run(tmp_path, env, "maddpg", 1, -60.0)
+    flat_run(tmp_path, env, "maddpg", 2, -62.0)
+    legends = []
+    original = report.save
+
+    def spy(fig, path):
+        legends.extend(t.get_text() for ax in fig.axes if ax.get_legend() for t in ax.get_legend().get_texts())
+        original(fig, path)
+
+    monkeypatch.setattr(report, "save", spy)
+    text = report_text(tmp_path)
+    assert "matd3 (1 seed)" in legends and "maddpg (2 seeds)" in legends
+    assert not re.search(r"\b1 (seeds|tasks|runs)\b", text + " ".join(legends))
+    assert "| simple_spread_v3 | matd3 | 1 | -50.00 (one seed) | n/a | s1 -50.00 |" in text
+    assert "rows with one seed: no std and no interval" in text
+    assert "| matd3 | 1 run, 1 task | " in text and "| maddpg | 2 runs, 1 task | " in text
+    assert report.plural(1, "seed") == "1 seed" and report.plural(0, "task") == "0 tasks"
+    assert report.plural(2, "task") == "2 tasks"
+
+
+def test_normalised_iqm_by_hand(tmp_path):
+    refs = report.REFERENCES
+    # two tasks, 3 and 4 seeds: normalised scores by hand, then the IQM of all 7 together
+    finals = {"simple_spread_v3": [-50.0, -55.0, -60.0], "simple_speaker_listener_v4": [-13.0, -15.0, -20.0, -30.0]}
+    scores = []
+    for env, xs in finals.items():
+        r, b = refs[env]["random"][0], refs[env]["best"][0]
+        scores += [(x - r) / (b - r) for x in xs]
+        for seed, x in enumerate(xs, 1):
+            flat_run(tmp_path, env, "matd3", seed, x)
+    np.testing.assert_allclose(report.normalised_score(finals["simple_spread_v3"], "simple_spread_v3"), scores[:3])
+    ordered = sorted(scores)
+    iqm_hand = np.mean(ordered[1:-1])  # trim int(0.25 * 7) = 1 from each end
+    groups = [report.normalised_score(xs, env) for env, xs in finals.items()]
+    point, (low, high) = report.stratified_bootstrap_iqm(groups)
+    assert point == pytest.approx(iqm_hand)
+    assert low <= point <= high and low >= min(scores) and high <= max(scores) and low < high
+    # stratified: every resample redraws within each task, so tasks whose runs agree leave no spread at all
+    # (a pooled resample of [0, 0, 1, 1] would give IQMs from 0 to 1)
+    assert report.stratified_bootstrap_iqm([np.zeros(2), np.ones(2)]) == (0.5, (0.5, 0.5))
+    text = report_text(tmp_path)
+    assert f"| matd3 | 7 runs, 2 tasks | {iqm_hand:.2f} [{low:.2f}, {high:.2f}] |" in text
+    assert "stratified percentile bootstrap" in text and "fewer than 10 runs" in text
+    assert f"| simple_spread_v3 | {refs['simple_spread_v3']['random'][0]:.2f} |" in text  # the references are named
+
+
+def test_task_without_references_is_left_out(tmp_path):
+    flat_run(tmp_path, "made_up_task", "matd3", 1, -5.0)
+    flat_run(tmp_path, "simple_spread_v3", "matd3", 1, -50.0)
+    text = report_text(tmp_path)
+    assert "Left out, no references: made_up_task." in text
+
+
+def test_random_reference_reproduces_its_procedure():
+    env = "simple_speaker_listener_v4"
+    assert report.measure_random_reference(env, episodes=1000, seed=0) == pytest.approx(report.REFERENCES[env]["random"][0], abs=5e-3)
+
+
+def test_report_without_runs_is_a_clear_error(tmp_path):
+    with pytest.raises(SystemExit, match="no finished runs"):
+        report.write_report([str(tmp_path)], str(tmp_path / "rep"))
