@@ -137,22 +137,33 @@ MPE2_ENV_IDS = (
     "simple_tag_v3",
     "simple_world_comm_v3",
 )
-# Extra env ids live in their own module next to the script, imported only when asked for.
-EXTRA_ENV_MODULES = {"simple_spread_multigoal": "simple_spread_multigoal"}
-KNOWN_ENV_IDS = MPE2_ENV_IDS + tuple(EXTRA_ENV_MODULES)
 MAX_CYCLES = 25
+# Extra env ids live in their own module next to the script, imported only when asked for:
+# env id -> (module, its parallel_env's arguments). The robot tasks keep their own 200-step limit.
+EXTRA_ENVS = {
+    "simple_spread_multigoal": ("simple_spread_multigoal", {"max_cycles": MAX_CYCLES}),
+    "multi_robot_nav": ("multi_robot_nav", {"map_name": "empty"}),
+    "multi_robot_nav_obstacles": ("multi_robot_nav", {"map_name": "obstacles"}),
+}
+KNOWN_ENV_IDS = MPE2_ENV_IDS + tuple(EXTRA_ENVS)
 
 
 def make_env(env_id: str, render_mode=None):
-    """A PettingZoo parallel env with continuous actions and the 25-step limit (SPEC section 1)."""
-    if env_id in EXTRA_ENV_MODULES:
+    """A PettingZoo parallel env with continuous actions (mpe2: the 25-step limit, SPEC section 1)."""
+    if env_id in EXTRA_ENVS:
+        name, kwargs = EXTRA_ENVS[env_id]
         try:
-            module = importlib.import_module(EXTRA_ENV_MODULES[env_id])
+            module = importlib.import_module(name)
         except ModuleNotFoundError:
-            sys.exit(f"error: --env-id {env_id} needs {EXTRA_ENV_MODULES[env_id]}.py next to this script")
-    else:
-        module = importlib.import_module(f"mpe2.{env_id}")
+            sys.exit(f"error: --env-id {env_id} needs {name}.py next to this script")
+        return module.parallel_env(continuous_actions=True, render_mode=render_mode, **kwargs)
+    module = importlib.import_module(f"mpe2.{env_id}")
     return module.parallel_env(continuous_actions=True, max_cycles=MAX_CYCLES, render_mode=render_mode)
+
+
+def episode_metrics(infos: dict, agent: str) -> dict:
+    """The env's own end-of-episode numbers, `infos[agent]["episode_metrics"]` (captures, success_rate, ...)."""
+    return infos.get(agent, {}).get("episode_metrics", {})
 
 
 def paper_return(env_id: str, team_return: float, n_agents: int, steps: int = MAX_CYCLES):
@@ -342,7 +353,7 @@ def evaluate(actor, spec: EnvSpec, env, env_id: str, episodes: int, device, fram
 
     With a `frames` list, the first `record` episodes are rendered into it (env made with rgb_array).
     """
-    team, per_agent = [], []
+    team, per_agent, metrics = [], [], []
     for episode in range(episodes):
         obs, _ = env.reset()
         ret = np.zeros(spec.n)
@@ -351,17 +362,20 @@ def evaluate(actor, spec: EnvSpec, env, env_id: str, episodes: int, device, fram
         while env.agents:
             if recording:
                 frames.append(env.render())
-            obs, rew, _, _, _ = env.step(spec.env_actions(act_noiseless(actor, spec, spec.obs_array(obs), device)))
+            obs, rew, _, _, infos = env.step(spec.env_actions(act_noiseless(actor, spec, spec.obs_array(obs), device)))
             ret += [rew[a] for a in spec.agents]
             steps += 1
         team.append(ret.sum())
         per_agent.append(ret)
+        metrics.append(episode_metrics(infos, spec.agents[0]))
     result = {"team_return": float(np.mean(team))}
     paper = [paper_return(env_id, t, spec.n, steps) for t in team]
     if paper[0] is not None:
         result["paper_return"] = float(np.mean(paper))
     for i, a in enumerate(spec.agents):
         result[f"agent_{a}_return"] = float(np.mean([r[i] for r in per_agent]))
+    for key in metrics[0]:  # e.g. success_rate: the mean over the episodes of the env's own metric
+        result[key] = float(np.mean([m[key] for m in metrics]))
     return result
 
 
@@ -417,9 +431,13 @@ class EvalLog:
 
     def write(self, global_step: int, result: dict):
         if self.writer is None:
-            self.file = open(self.path, "a", newline="")
-            self.writer = csv.DictWriter(self.file, fieldnames=["global_step"] + list(result), lineterminator=self.newline)
-            if self.file.tell() == 0:
+            self.file = open(self.path, "a+", newline="")
+            self.file.seek(0)
+            header = self.file.readline().rstrip("\r\n")
+            fields = header.split(",") if header else ["global_step"] + list(result)  # a resumed file keeps its columns
+            self.writer = csv.DictWriter(self.file, fieldnames=fields, lineterminator=self.newline, restval="",
+                                         extrasaction="ignore")
+            if not header:
                 self.writer.writeheader()
         self.writer.writerow({"global_step": global_step, **result})
         self.file.flush()
@@ -867,8 +885,8 @@ if __name__ == "__main__":
             obs_np = next_obs_np
             if not env.agents:
                 writer.add_scalar("charts/episodic_return", ep_return, global_step)
-                if "captures" in infos.get(spec.agents[0], {}):  # simple_spread_multigoal's goals reached
-                    writer.add_scalar("charts/captures", infos[spec.agents[0]]["captures"], global_step)
+                for key, value in episode_metrics(infos, spec.agents[0]).items():  # e.g. captures, success_rate
+                    writer.add_scalar(f"charts/{key}", value, global_step)
                 obs, _ = env.reset()
                 obs_np, ep_return = spec.obs_array(obs), 0.0
 

@@ -6,7 +6,8 @@ and shapes, local_ratio, collisions, 25 steps) whose landmarks are goals that mo
 after each step every landmark within `capture_radius` of some agent is captured, every agent gets
 `+capture_bonus` per captured landmark in that step's reward, and the landmark respawns uniformly
 in [-1, 1]^2 from the env's own seeded RNG. `infos[agent]["captures"]` counts the episode's
-captures so far (`"step_captures"`: this step's).
+captures so far (`"step_captures"`: this step's), and `"episode_metrics"` holds it as
+`{"captures": n}` for the scripts, which log it as charts/captures and eval/captures.
 
     import simple_spread_multigoal
     env = simple_spread_multigoal.parallel_env(continuous_actions=True)
@@ -45,7 +46,7 @@ class raw_env(spread_raw_env):
         super().reset(seed=seed, options=options)
         self.episode_captures = 0
         for name in self.agents:
-            self.infos[name] = {"captures": 0, "step_captures": 0}
+            self.infos[name] = {"captures": 0, "step_captures": 0, "episode_metrics": {"captures": 0.0}}
 
     def captured_landmarks(self):
         """Landmarks within capture_radius of at least one agent (checked before any respawn)."""
@@ -61,7 +62,8 @@ class raw_env(spread_raw_env):
         self.episode_captures += len(captured)
         for agent in self.world.agents:
             self.rewards[agent.name] += self.capture_bonus * len(captured)
-            self.infos[agent.name] = {"captures": self.episode_captures, "step_captures": len(captured)}
+            self.infos[agent.name] = {"captures": self.episode_captures, "step_captures": len(captured),
+                                      "episode_metrics": {"captures": float(self.episode_captures)}}
 
 
 env = make_env(raw_env)

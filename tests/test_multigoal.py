@@ -69,7 +69,7 @@ def test_agent_on_landmark_triggers_exactly_one_capture():
     place(ref, [(0.5, 0.5), (-0.8, 0.8), (0.8, -0.8)], [(0.5, 0.5), (-0.2, -0.2), (0.0, 0.9)])
     _, rew, _, _, info = env.step({a: NO_OP for a in env.agents})
     _, ref_rew, _, _, _ = ref.step({a: NO_OP for a in ref.agents})
-    assert info["agent_0"] == {"captures": 1, "step_captures": 1}
+    assert info["agent_0"] == {"captures": 1, "step_captures": 1, "episode_metrics": {"captures": 1.0}}
     for a in env.agents:
         assert rew[a] == pytest.approx(ref_rew[a] + 1.0)  # the bonus, to every agent
     landmarks = env.unwrapped.world.landmarks
@@ -111,8 +111,9 @@ def test_scripts_train_on_multigoal(script, tmp_path):
     run_script(script, ["--env-id", "simple_spread_multigoal", *TINY], tmp_path)
     run = run_dir(tmp_path)
     rows = read_eval(run)
-    assert "paper_return" not in rows[0]
-    assert "charts/captures" in tb_scalars(run)
+    assert "paper_return" not in rows[0] and float(rows[-1]["captures"]) >= 0  # eval/captures: the env's own metric
+    scalars = tb_scalars(run)
+    assert "charts/captures" in scalars and "eval/captures" in scalars
 
 
 def test_script_alone_without_the_module_says_so(tmp_path):
