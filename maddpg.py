@@ -2,13 +2,18 @@
 # Reading of every open detail: SPEC.md sections 1-3 (Wang et al. 2025, Electronics 14(21):4181).
 # Blocks between "# --- shared: NAME ---" and "# --- end shared ---" are repeated verbatim in
 # matd3.py and matd3_ahd.py (tests/test_shared_blocks.py keeps the copies identical).
+import contextlib
 import csv
+import dataclasses
 import importlib
+import math
 import os
 import pickle
 import random
+import re
 import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass
 
@@ -98,41 +103,102 @@ class Args:
 
 
 # --- shared: validation ---
-def check_args(args) -> None:
-    """Exit with a one-line message naming the flag on a bad value (never a traceback)."""
+EVAL_SEED_OFFSET = 100_000  # the evaluation env's seed is --seed + this: its own stream
 
-    def fail(flag, why):
-        sys.exit(f"error: --{flag} {why}")
 
-    for name in ("total_timesteps", "buffer_size", "batch_size", "eval_every", "eval_episodes", "threads"):
-        if getattr(args, name) <= 0:
-            fail(name.replace("_", "-"), f"must be positive, got {getattr(args, name)}")
-    if getattr(args, "policy_frequency", 1) <= 0:
-        fail("policy-frequency", f"must be positive, got {args.policy_frequency}")
-    if args.learning_starts < 0:
-        fail("learning-starts", f"must be >= 0, got {args.learning_starts}")
+def positive(v):
+    return v > 0
+
+
+def non_negative(v):
+    return v >= 0
+
+
+# What every numeric flag the scripts share may be: name -> (test, what it must be). Each script
+# adds its own flags to the table (RULES); check_args reads the table, then the relations between flags.
+COMMON_RULES = {
+    "seed": (lambda v: 0 <= v <= 2**32 - 1 - EVAL_SEED_OFFSET, f"must be in [0, {2**32 - 1 - EVAL_SEED_OFFSET}]"),
+    "threads": (lambda v: 1 <= v <= 1024, "must be in [1, 1024]"),
+    "checkpoint_every": (non_negative, "must be >= 0"),
+    "total_timesteps": (positive, "must be positive"),
+    "buffer_size": (positive, "must be positive"),
+    "batch_size": (positive, "must be positive"),
+    "learning_starts": (non_negative, "must be >= 0"),
+    "actor_lr": (positive, "must be positive"),
+    "critic_lr": (positive, "must be positive"),
+    "gamma": (lambda v: 0 <= v <= 1, "must be in [0, 1]"),
+    "tau": (lambda v: 0 < v <= 1, "must be in (0, 1]"),
+    "max_grad_norm": (positive, "must be positive"),
+    "exploration_noise": (non_negative, "must be >= 0"),
+    "exploration_noise_final": (non_negative, "must be >= 0"),
+    "exploration_noise_decay_steps": (non_negative, "must be >= 0"),
+    "policy_frequency": (positive, "must be positive"),
+    "eval_every": (positive, "must be positive"),
+    "eval_episodes": (positive, "must be positive"),
+}
+
+
+def fail(flag: str, why: str):
+    sys.exit(f"error: --{flag.replace('_', '-')} {why}")
+
+
+def check_args(args, rules: dict) -> None:
+    """Exit with a one-line message naming the flag on a bad value (never a traceback).
+
+    Every float flag must be finite and every numeric flag pass its entry of `rules`; then the
+    relations between flags and the files that flags name.
+    """
+    for name, value in vars(args).items():
+        if isinstance(value, float) and not math.isfinite(value):
+            fail(name, f"must be a finite number, got {value}")
+        if name in rules and not rules[name][0](value):
+            fail(name, f"{rules[name][1]}, got {value}")
     if args.batch_size > args.buffer_size:
-        fail("batch-size", f"({args.batch_size}) must not exceed --buffer-size ({args.buffer_size})")
-    if not 0.0 < args.tau <= 1.0:
-        fail("tau", f"must be in (0, 1], got {args.tau}")
-    if not 0.0 <= args.gamma <= 1.0:
-        fail("gamma", f"must be in [0, 1], got {args.gamma}")
-    for name in ("actor_lr", "critic_lr", "max_grad_norm"):
-        if not getattr(args, name) > 0:
-            fail(name.replace("_", "-"), f"must be positive, got {getattr(args, name)}")
-    for name in ("exploration_noise", "exploration_noise_final", "exploration_noise_decay_steps", "policy_noise", "noise_clip"):
-        if hasattr(args, name) and getattr(args, name) < 0:
-            fail(name.replace("_", "-"), f"must be >= 0, got {getattr(args, name)}")
+        fail("batch_size", f"({args.batch_size}) must not exceed --buffer-size ({args.buffer_size})")
+    if args.exp_name and (args.exp_name in (".", "..") or any(c in args.exp_name for c in "/\\" + os.sep)):
+        fail("exp_name", f"must be a plain name (no path separator, not '..'), got {args.exp_name!r}")
     if args.env_id not in KNOWN_ENV_IDS:
-        fail("env-id", f"'{args.env_id}' is unknown; known ids: {', '.join(KNOWN_ENV_IDS)}")
+        fail("env_id", f"'{args.env_id}' is unknown; known ids: {', '.join(KNOWN_ENV_IDS)}")
     if args.eval_only and not args.load:
-        fail("eval-only", "needs --load PATH")
+        fail("eval_only", "needs --load PATH")
     if args.load and not os.path.isfile(args.load):
         fail("load", f"'{args.load}' is not a file")
     if args.resume and not os.path.isfile(args.resume):
         fail("resume", f"'{args.resume}' is not a file")
-    if args.checkpoint_every < 0:
-        fail("checkpoint-every", f"must be >= 0, got {args.checkpoint_every}")
+
+
+def check_learning_starts(args) -> None:
+    """After the flags of each script (theirs name the problem first): a buffer that can never start learning."""
+    if args.learning_starts >= args.buffer_size:
+        fail("buffer_size", f"({args.buffer_size}) must exceed --learning-starts ({args.learning_starts}), "
+                            "or training never starts")
+
+
+def parse_args(argv) -> "Args":
+    """tyro's command line, with a one-line error for a value that is not a number, and integer-valued
+    scientific notation accepted for the integer flags (`--total-timesteps 1e5`)."""
+    kinds = {}
+    for f in dataclasses.fields(Args):
+        if f.type in (int, float, "int", "float"):
+            for flag in (f"--{f.name.replace('_', '-')}", f"--{f.name}"):
+                kinds[flag] = "int" if f.type in (int, "int") else "float"
+    out, previous = [], None
+    for token in argv:
+        flag, eq, value = token.partition("=")
+        flag, value = (flag, value) if eq else (previous, token)
+        if flag in kinds and not (not eq and token.startswith("--")):
+            try:
+                number = float(value)
+            except ValueError:
+                fail(flag[2:], f"needs {'an integer' if kinds[flag] == 'int' else 'a number'}, got {value!r}")
+            if kinds[flag] == "int" and not re.fullmatch(r"-?[0-9]+", value):
+                if not (math.isfinite(number) and number.is_integer()):
+                    fail(flag[2:], f"needs an integer, got {value!r}")
+                value = str(int(number))  # 1e5 -> 100000
+            token = f"{flag}={value}" if eq else value
+        out.append(token)
+        previous = token if not eq else None
+    return tyro.cli(Args, args=out)
 # --- end shared ---
 
 
@@ -306,6 +372,30 @@ def check_finite(name: str, value: torch.Tensor):
 
 
 # --- shared: replay buffer ---
+def free_memory(device):
+    """Bytes available for new allocations on `device` (None where it cannot be told)."""
+    if device.type == "cuda":
+        return torch.cuda.mem_get_info(device)[0]
+    try:
+        with open("/proc/meminfo") as f:
+            return next(int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:"))
+    except (OSError, StopIteration, ValueError):
+        return None
+
+
+def check_buffer_memory(capacity: int, device_bytes_per_slot: int, host_bytes_per_slot: int, device):
+    """A one-line error naming --buffer-size when the replay buffer would not fit in memory."""
+    cpu, device = torch.device("cpu"), torch.device(device)
+    needs = [(capacity * device_bytes_per_slot, device), (capacity * host_bytes_per_slot, cpu)]
+    if device.type == "cpu":
+        needs = [(capacity * (device_bytes_per_slot + host_bytes_per_slot), cpu)]
+    for nbytes, where in needs:
+        free = free_memory(where)
+        if free is not None and nbytes > free:
+            sys.exit(f"error: --buffer-size {capacity} needs {nbytes / 2**30:.1f} GiB for the replay buffer on the "
+                     f"{where.type}, but {free / 2**30:.1f} GiB are free")
+
+
 class ReplayBuffer:
     """Preallocated ring buffer; one row holds (obs, act, rew, next_obs, done) of all agents.
 
@@ -313,7 +403,7 @@ class ReplayBuffer:
     A batch is one `index_select` of rows.
     """
 
-    def __init__(self, capacity: int, spec: EnvSpec, device):
+    def __init__(self, capacity: int, spec: EnvSpec, device, host_bytes_per_slot: int = 0):
         n = spec.n
         sizes = {"obs": n * spec.obs_pad, "act": n * spec.act_pad, "rew": n, "next_obs": n * spec.obs_pad, "done": n}
         self.slices, start = {}, 0
@@ -321,6 +411,7 @@ class ReplayBuffer:
             self.slices[key] = slice(start, start + size)
             start += size
         self.shapes = {"obs": (n, spec.obs_pad), "act": (n, spec.act_pad), "rew": (n,), "next_obs": (n, spec.obs_pad), "done": (n,)}
+        check_buffer_memory(capacity, 4 * start, host_bytes_per_slot, device)
         self.storage = torch.empty(capacity, start, device=device)  # rows past `size` are never read
         self.row = np.zeros(start, dtype=np.float32)
         self.capacity, self.device = capacity, device
@@ -354,16 +445,20 @@ class ReplayBuffer:
 
 
 # --- shared: aep ---
+AEP_RULES = {
+    "aep_window": (lambda v: 2 <= v <= 1_000_000, "must be in [2, 1000000]"),
+    "aep_m": (non_negative, "must be >= 0"),
+    "aep_eta_up": (lambda v: v >= 1, "must be >= 1"),
+    "aep_eta_down": (lambda v: 0 < v <= 1, "must be in (0, 1]"),
+    "aep_sigma_max": (positive, "must be positive"),
+    "aep_sigma_min": (positive, "must be positive"),
+}
+
+
 def check_aep_args(args) -> None:
-    """The AEP flags of SPEC section 4; one-line message naming the flag."""
-    if args.aep_window < 2:
-        sys.exit(f"error: --aep-window must be at least 2, got {args.aep_window}")
-    if not 0 < args.aep_sigma_min <= args.aep_sigma_max:
-        sys.exit(f"error: --aep-sigma-min ({args.aep_sigma_min}) must be positive and not above --aep-sigma-max ({args.aep_sigma_max})")
-    if args.aep_eta_up < 1:
-        sys.exit(f"error: --aep-eta-up must be >= 1, got {args.aep_eta_up}")
-    if not 0 < args.aep_eta_down <= 1:
-        sys.exit(f"error: --aep-eta-down must be in (0, 1], got {args.aep_eta_down}")
+    """The relation between the AEP flags of SPEC section 4 (each flag's own range: AEP_RULES)."""
+    if args.aep_sigma_min > args.aep_sigma_max:
+        fail("aep_sigma_min", f"({args.aep_sigma_min}) must not exceed --aep-sigma-max ({args.aep_sigma_max})")
 
 
 class AdaptiveExploration:
@@ -675,20 +770,36 @@ def save_checkpoint(path: str, state: dict):
     Ctrl-C/SIGTERM wait until the rename is done; a failed write removes its temp file, keeps the
     previous checkpoint and raises WriteError saying what failed.
     """
-    blocked = hasattr(signal, "pthread_sigmask")
-    if blocked:
-        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    with signals_deferred():
+        try:
+            torch.save(state, path + ".tmp")
+            os.replace(path + ".tmp", path)
+        except (OSError, RuntimeError) as e:  # torch.save reports a full disk as RuntimeError
+            if os.path.exists(path + ".tmp"):
+                os.remove(path + ".tmp")
+            kept = " (the previous checkpoint is kept)" if os.path.exists(path) else ""
+            raise WriteError(f"could not write the checkpoint {path}: {e} (disk full or folder not writable?){kept}") from None
+
+
+@contextlib.contextmanager
+def signals_deferred():
+    """SIGINT/SIGTERM that arrive inside the block are handled after it, by the handlers that were in place."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    pending, handlers = [], {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    for s in handlers:
+        signal.signal(s, lambda signum, frame: pending.append(signum))
     try:
-        torch.save(state, path + ".tmp")
-        os.replace(path + ".tmp", path)
-    except (OSError, RuntimeError) as e:  # torch.save reports a full disk as RuntimeError
-        if os.path.exists(path + ".tmp"):
-            os.remove(path + ".tmp")
-        kept = " (the previous checkpoint is kept)" if os.path.exists(path) else ""
-        raise WriteError(f"could not write the checkpoint {path}: {e} (disk full or folder not writable?){kept}") from None
+        yield
     finally:
-        if blocked:
-            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+        for s, handler in handlers.items():
+            signal.signal(s, handler)
+        for signum in pending:
+            if callable(handlers[signum]):
+                handlers[signum](signum, None)  # e.g. StopFlag: a second Ctrl-C aborts now, after the rename
+            elif handlers[signum] == signal.SIG_DFL:
+                os.kill(os.getpid(), signum)
 
 
 def new_run_dir(base: str) -> str:
@@ -833,11 +944,20 @@ class MADDPG:
         return actor_loss.detach()
 
 
+RULES = {**COMMON_RULES, **AEP_RULES}  # every numeric flag's allowed values
+
+
+def validate(args) -> None:
+    """Every check of the flags, in order; a one-line error naming the flag on the first bad one."""
+    check_args(args, RULES)
+    check_aep_args(args)
+    check_learning_starts(args)
+
+
 if __name__ == "__main__":
     sys.stdout = PipeSafeStdout(sys.stdout)
-    args = tyro.cli(Args)
-    check_args(args)
-    check_aep_args(args)
+    args = parse_args(sys.argv[1:])
+    validate(args)
     args.exp_name = args.exp_name or ("maddpg_aep" if args.aep else "maddpg")
     torch.set_num_threads(args.threads)
     if args.cuda and not torch.cuda.is_available():
@@ -863,7 +983,7 @@ if __name__ == "__main__":
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
-    eval_env.reset(seed=args.seed + 100_000)
+    eval_env.reset(seed=args.seed + EVAL_SEED_OFFSET)
 
     if args.eval_only:
         actor = load_actor(args.load, spec, args.env_id, device)

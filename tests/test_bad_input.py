@@ -27,9 +27,24 @@ COMMON = [
     (["--eval-only"], "--eval-only"),
     (["--load", "missing.cleanrl_model"], "--load"),
     (["--resume", "missing.pt"], "--resume"),
+    (["--seed", "-1"], "--seed"),
+    (["--seed", "99999999999"], "--seed"),
+    (["--buffer-size", str(10**9)], "--buffer-size"),  # more than any test machine's memory: say how much
+    (["--buffer-size", str(10**12)], "--buffer-size"),
+    (["--buffer-size", "1000", "--learning-starts", "1000", "--batch-size", "32"], "--learning-starts"),
+    (["--actor-lr", "inf"], "--actor-lr"),
+    (["--exploration-noise", "nan"], "--exploration-noise"),
+    (["--exploration-noise", "inf"], "--exploration-noise"),
+    (["--max-grad-norm", "inf"], "--max-grad-norm"),
+    (["--exp-name", "../outside"], "--exp-name"),
+    (["--exp-name", "a/b"], "--exp-name"),
+    (["--total-timesteps", "1.5"], "needs an integer"),
+    (["--total-timesteps=2.5e0"], "needs an integer"),
+    (["--gamma", "abc"], "needs a number"),
 ]
 MECHANISMS = {
-    "maddpg.py": [(["--aep-window", "1"], "--aep-window"), (["--aep-sigma-min", "0.3"], "--aep-sigma-min")],
+    "maddpg.py": [(["--aep-window", "1"], "--aep-window"), (["--aep-sigma-min", "0.3"], "--aep-sigma-min"),
+                  (["--aep-eta-up", "nan"], "--aep-eta-up"), (["--aep-m", "inf"], "--aep-m")],
     "matd3_ahd.py": [
         (["--hsp-clusters", "0"], "--hsp-clusters"),
         (["--hsp-clusters", "2000", "--buffer-size", "1000", "--batch-size", "32"], "--hsp-clusters"),
@@ -40,8 +55,16 @@ MECHANISMS = {
         (["--ddu-alpha", "0"], "--ddu-alpha"),
         (["--hsp-phi", "-0.1"], "--hsp-phi"),
         (["--hsp-refit-every", "0"], "--hsp-refit-every"),
+        (["--hsp-phi", "nan"], "--hsp-phi"),
+        (["--hsp-phi", "inf"], "--hsp-phi"),
+        (["--ddu-band", "nan"], "--ddu-band"),
+        (["--ddu-low", "nan"], "--ddu-low"),
+        (["--aep-eta-up", "inf"], "--aep-eta-up"),
+        (["--aep-sigma-max", "inf"], "--aep-sigma-max"),
+        (["--policy-noise", "nan"], "--policy-noise"),
     ],
-    "matd3.py": [(["--policy-frequency", "0"], "--policy-frequency"), (["--noise-clip", "-1"], "--noise-clip")],
+    "matd3.py": [(["--policy-frequency", "0"], "--policy-frequency"), (["--noise-clip", "-1"], "--noise-clip"),
+                 (["--policy-noise", "inf"], "--policy-noise"), (["--noise-clip", "inf"], "--noise-clip")],
 }
 
 
@@ -73,6 +96,7 @@ def run_main(script, argv, cwd, monkeypatch):
     """The script's command line, in this process (no torch import per case); returns the exit message."""
     monkeypatch.chdir(cwd)
     monkeypatch.setattr(sys, "argv", [script, *argv])
+    monkeypatch.setattr(sys, "stdout", sys.stdout)  # the scripts wrap stdout: put it back afterwards
     with pytest.raises(SystemExit) as exc:
         runpy.run_path(os.path.join(ROOT, script), run_name="__main__")
     return exc.value.code
@@ -127,3 +151,43 @@ def test_non_finite_loss_stops_with_step_loss_and_finite_checkpoint(script, tmp_
         for v in net.values():
             if torch.is_tensor(v):
                 assert torch.isfinite(v).all()
+
+
+# Values of 10**15 (ints) or 1e15 (floats) that a flag deliberately accepts: odd but harmless
+# (a long run, no clipping, actions clipped to [-1, 1], sigma capped at --aep-sigma-max, ...).
+# --buffer-size accepts it here and is refused by the memory check when the buffer is made.
+HUGE_OK = {"checkpoint_every", "total_timesteps", "buffer_size", "actor_lr", "critic_lr", "max_grad_norm",
+           "exploration_noise", "exploration_noise_final", "exploration_noise_decay_steps", "policy_frequency",
+           "eval_every", "eval_episodes", "policy_noise", "noise_clip", "aep_m", "aep_eta_up", "aep_sigma_max",
+           "hsp_kmeans_iters", "hsp_fit_samples", "hsp_refit_every", "ddu_period", "ddu_band", "ddu_low"}
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_every_numeric_flag_refuses_non_finite_and_out_of_range_values(script):
+    """Walk every numeric field of Args: it has a rule, and nan, +-inf, negative and (unless HUGE_OK)
+    huge values stop with a one-line message naming exactly that flag."""
+    import dataclasses
+    import math
+
+    module = runpy.run_path(os.path.join(ROOT, script), run_name="walk")
+    Args, validate = module["Args"], module["validate"]
+    numeric = [f for f in dataclasses.fields(Args) if f.type in (int, float, "int", "float")]
+    assert {f.name for f in numeric} <= set(module["RULES"]), "a numeric flag without a rule"
+    for field in numeric:
+        is_float = field.type in (float, "float")
+        values = [-1e12 if is_float else -10**12]
+        values += [math.nan, math.inf, -math.inf] if is_float else []
+        values += [] if field.name in HUGE_OK else [1e15 if is_float else 10**15]
+        for value in values:
+            with pytest.raises(SystemExit) as exc:
+                validate(Args(**{field.name: value}))
+            message = exc.value.code
+            flag = "--" + field.name.replace("_", "-")
+            assert isinstance(message, str) and message.startswith("error: ") and "\n" not in message, message
+            assert flag in message, (field.name, value, message)
+        validate(Args())  # the defaults pass
+
+
+def test_scientific_notation_for_step_counts(tmp_path):
+    flags = TINY[2:] + ["--total-timesteps", "3e2"]
+    assert "done: 300 steps" in run_script("matd3.py", flags, tmp_path).stdout

@@ -157,3 +157,109 @@ def test_runs_started_in_the_same_second_get_their_own_folders(tmp_path, monkeyp
     for name in (base, base + "_2"):
         with open(tmp_path / "runs" / name / "eval.csv") as f:
             assert [line.split(",")[0] for line in f.readlines()] == ["global_step", "150"]
+
+
+def test_eval_every_above_the_budget_still_evaluates_the_last_step(tmp_path):
+    from helpers import TINY
+
+    run_script("matd3.py", [*TINY, "--eval-every", "1000", "--capture-video"], tmp_path)
+    run = run_dir(tmp_path)
+    with open(os.path.join(run, "eval.csv")) as f:
+        assert [line.split(",")[0] for line in f.read().splitlines()] == ["global_step", "300"]
+    assert os.path.isfile(os.path.join(run, "videos", "step300.gif"))
+
+
+def test_resume_repairs_a_damaged_eval_csv(tmp_path):
+    from helpers import TINY
+
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    longer = TINY[:1] + ["450"] + TINY[2:]
+    run_script("matd3.py", longer, tmp_path / "a")
+    run_script("matd3.py", [*TINY, "--checkpoint-every", "300", "--checkpoint-buffer"], tmp_path / "b")
+    run = run_dir(tmp_path / "b")
+    path = os.path.join(run, "eval.csv")
+    with open(path, "rb") as f:
+        good = f.read()
+    lines = good.split(b"\r\n")
+    damaged = lines[0] + b"\r\n" + lines[1] + b"\r\n\r\ngarbage,line\r\n\xff\xfe\x00binary\r\n" + lines[2] + b"\r\n30"
+    with open(path, "wb") as f:
+        f.write(damaged)  # a blank, a garbage and a binary line, then a row cut off mid-write
+    out = run_script("matd3.py", ["--resume", os.path.join(run, "checkpoint.pt"), "--total-timesteps", "450"], tmp_path / "b")
+    assert "dropped 3 damaged line(s)" in out.stdout
+    with open(path, "rb") as f:
+        repaired = f.read()
+    with open(os.path.join(run_dir(tmp_path / "a"), "eval.csv"), "rb") as f:
+        assert repaired == f.read()  # same rows, one line ending throughout
+    with open(path, "wb") as f:
+        f.write(b"\r\n".join(lines[1:]))  # its header lost
+    out = run_script("matd3.py", ["--resume", os.path.join(run, "checkpoint.pt"), "--total-timesteps", "600"],
+                     tmp_path / "b", check=False)
+    assert out.returncode != 0 and "Traceback" not in out.stderr and "header" in out.stderr.strip().splitlines()[-1]
+
+
+def load_script(name):
+    import runpy
+
+    return runpy.run_path(os.path.join(ROOT, name), run_name="module")
+
+
+def test_failed_checkpoint_write_keeps_the_previous_one_and_says_why(tmp_path, monkeypatch):
+    import errno
+
+    import torch
+
+    module = load_script("matd3.py")
+    path = str(tmp_path / "checkpoint.pt")
+    module["save_checkpoint"](path, {"step": 1})
+
+    def full_disk(state, target):
+        with open(target, "wb") as f:
+            f.write(b"half a checkpoint")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(torch, "save", full_disk)
+    with pytest.raises(module["WriteError"], match="No space left.*disk full.*previous checkpoint is kept"):
+        module["save_checkpoint"](path, {"step": 2})
+    monkeypatch.undo()
+    assert torch.load(path, weights_only=False) == {"step": 1} and os.listdir(tmp_path) == ["checkpoint.pt"]
+    with pytest.raises(module["WriteError"], match="no_such_folder"):
+        module["save_checkpoint"](str(tmp_path / "no_such_folder" / "checkpoint.pt"), {"step": 3})
+
+
+class SignalDuringPickling:
+    """Sends this process SIGINT while torch.save is halfway through writing it."""
+
+    def __reduce__(self):
+        os.kill(os.getpid(), signal.SIGINT)
+        return (int, (7,))
+
+
+def test_ctrl_c_during_a_checkpoint_write_waits_for_the_rename(tmp_path):
+    import torch
+
+    module = load_script("matd3.py")
+    path = str(tmp_path / "checkpoint.pt")
+    previous = signal.getsignal(signal.SIGINT)
+    try:
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # Ctrl-C raises KeyboardInterrupt, as the second one does
+        with pytest.raises(KeyboardInterrupt):
+            module["save_checkpoint"](path, {"step": 5, "x": SignalDuringPickling()})
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert torch.load(path, weights_only=False) == {"step": 5, "x": 7}  # the whole checkpoint, then the interrupt
+    assert os.listdir(tmp_path) == ["checkpoint.pt"]
+
+
+def test_reader_of_stdout_going_away_does_not_break_the_run(tmp_path):
+    """`python matd3.py | head -1`: the pipe breaks after the first line; the run goes on and ends cleanly."""
+    from helpers import TINY
+
+    proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "matd3.py"), *TINY], cwd=tmp_path,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.readline()
+    proc.stdout.close()
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=300) == 0 and "Traceback" not in err and "Exception" not in err, err
+    with open(os.path.join(run_dir(tmp_path), "eval.csv")) as f:
+        assert f.read().splitlines()[-1].startswith("300,")
