@@ -954,9 +954,8 @@ def validate(args) -> None:
     check_learning_starts(args)
 
 
-if __name__ == "__main__":
-    sys.stdout = PipeSafeStdout(sys.stdout)
-    args = parse_args(sys.argv[1:])
+def main(args) -> None:
+    """Train (or evaluate, or resume) as the flags say."""
     validate(args)
     args.exp_name = args.exp_name or ("maddpg_aep" if args.aep else "maddpg")
     torch.set_num_threads(args.threads)
@@ -1155,3 +1154,8 @@ if __name__ == "__main__":
         eval_env.close()
     if stopped:
         sys.exit(EXIT_STOPPED)  # not finished: a sweep must not count it as done
+
+
+if __name__ == "__main__":
+    sys.stdout = PipeSafeStdout(sys.stdout)
+    main(parse_args(sys.argv[1:]))
