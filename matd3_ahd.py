@@ -119,6 +119,10 @@ class Args:
     """env steps between refits, from learning start on"""
     hsp_phi: float = 0.4
     """phi: importance-sampling exponent"""
+    hsp_size_exponent: float = 0.0
+    """remedy, not the paper: P(C_k) ~ |C_k|^BETA * priority(C_k) instead of Eq. 9's priority(C_k) (0 = Eq. 9; 1 = each transition by its cluster's mean priority)"""
+    hsp_min_cluster_frac: float = 0.0
+    """remedy, not the paper: at each refit, clusters holding less than this fraction of the stored transitions are merged away (0 = the paper)"""
     # DDU: dynamic delayed update (SPEC section 6, Eq. 13)
     ddu: bool = True
     """adapt the actor/target update interval (1-4) to the TD-error trend (replaces --policy-frequency)"""
@@ -238,6 +242,8 @@ MECHANISM_RULES = {  # the HSP and DDU flags of SPEC sections 5-6
     "hsp_fit_samples": (positive, "must be positive"),
     "hsp_refit_every": (positive, "must be positive"),
     "hsp_phi": (lambda v: 0 <= v <= 1, "must be in [0, 1]"),
+    "hsp_size_exponent": (lambda v: 0 <= v <= 1, "must be in [0, 1]"),
+    "hsp_min_cluster_frac": (lambda v: 0 <= v < 0.5, "must be in [0, 0.5)"),
     "ddu_alpha": (lambda v: 0 < v < 1, "must be in (0, 1)"),
     "ddu_period": (positive, "must be positive"),
     "ddu_band": (non_negative, "must be >= 0"),
@@ -250,12 +256,20 @@ def check_mechanism_args(args) -> None:
     check_aep_args(args)
     if args.hsp_clusters > args.buffer_size:
         fail("hsp_clusters", f"({args.hsp_clusters}) must not exceed --buffer-size ({args.buffer_size})")
+    for name in ("hsp_size_exponent", "hsp_min_cluster_frac"):
+        if not args.hsp and getattr(args, name) != 0:
+            fail(name, "changes HSP's sampling, so it does nothing with --no-hsp")
 
 
 def default_exp_name(args) -> str:
     """matd3_ahd with all three mechanisms, else matd3_ plus the ones that are on (matd3_none: none)."""
     on = [name for name in ("aep", "hsp", "ddu") if getattr(args, name)]
-    return "matd3_ahd" if len(on) == 3 else "matd3_" + ("_".join(on) or "none")
+    name = "matd3_ahd" if len(on) == 3 else "matd3_" + ("_".join(on) or "none")
+    if args.hsp and args.hsp_size_exponent:
+        name += f"_beta{args.hsp_size_exponent:g}"
+    if args.hsp and args.hsp_min_cluster_frac:
+        name += f"_minfrac{args.hsp_min_cluster_frac:g}"
+    return name
 
 
 # --- shared: env helpers ---
@@ -562,9 +576,17 @@ def aep_sigma(sigma, delta, threshold, eta_up, eta_down, sigma_min, sigma_max):
 # --- end shared ---
 
 
-def hsp_cluster_probs(sums: np.ndarray, counts: np.ndarray) -> np.ndarray:
-    """Eq. 8-9: priority(C_k) = mean member priority, P(C_k) = priority(C_k) / sum_j priority(C_j); empty: 0."""
+def hsp_cluster_probs(sums: np.ndarray, counts: np.ndarray, size_exponent: float = 0.0) -> np.ndarray:
+    """Eq. 8-9: priority(C_k) = mean member priority, P(C_k) = priority(C_k) / sum_j priority(C_j); empty: 0.
+
+    With `size_exponent` BETA > 0 (--hsp-size-exponent, our remedy, not the paper) P(C_k) is proportional to
+    |C_k|^BETA priority(C_k): under Eq. 9 a cluster's share of the batch does not depend on its size, so a
+    tiny cluster with a high mean TD error can fill a third of every batch; BETA = 1 gives every transition
+    the probability of its cluster's mean priority (cluster-averaged prioritised replay).
+    """
     priority = np.divide(sums, counts, out=np.zeros_like(sums, dtype=np.float64), where=counts > 0)
+    if size_exponent:
+        priority = priority * counts.astype(np.float64) ** size_exponent
     return priority / priority.sum()
 
 
@@ -572,6 +594,29 @@ def hsp_is_weights(p_cluster: np.ndarray, cluster_size: np.ndarray, n_stored: in
     """Eq. 10-12: P(t_i) = P(C_k) / |C_k| (uniform inside a cluster), w_i = (N P(t_i))^-phi, w_i /= max w."""
     w = (n_stored * p_cluster / cluster_size) ** -phi
     return w / w.max()
+
+
+def hsp_sampling_diagnostics(p_cluster: np.ndarray, counts: np.ndarray, phi: float) -> dict:
+    """What HSP's sampling does to the batch, in O(K) from the cluster sizes and P(C_k) (issue 10):
+
+    batch_share_max: the largest P(C_k); min_cluster_frac: the smallest non-empty |C_k| / N;
+    oversampling_max: the largest N P(t_i) (1 = as often as uniform replay); ess_frac: the Kish effective
+    sample size (sum P)^2 / sum P^2 of P(t_i) over the N stored transitions, divided by N; ess_frac_is: the
+    same for P(t_i) w_i, the weight each stored transition really gets in the IS-weighted loss (Eq. 11-12).
+    """
+    filled = counts > 0
+    n = counts.sum()
+    p, size = p_cluster[filled], counts[filled].astype(np.float64)
+    per_transition = p / size  # Eq. 10
+    w = (n * per_transition) ** -phi  # Eq. 11
+    weighted = per_transition * w / w.max()  # Eq. 12
+    return {
+        "batch_share_max": float(p.max()),
+        "min_cluster_frac": float(size.min() / n),
+        "oversampling_max": float((n * per_transition).max()),
+        "ess_frac": float(1.0 / (n * (size * per_transition**2).sum())),
+        "ess_frac_is": float((size * weighted).sum() ** 2 / (n * (size * weighted**2).sum())),
+    }
 
 
 def kmeans(x: torch.Tensor, k: int, iters: int, rng: np.random.Generator) -> torch.Tensor:
@@ -604,9 +649,12 @@ class ClusteredReplayBuffer(ReplayBuffer):
     and priority updates touch only the batch's slots: O(batch), never O(buffer).
     """
 
-    def __init__(self, capacity, spec, device, n_clusters, phi, kmeans_iters, fit_samples, seed):
+    def __init__(self, capacity, spec, device, n_clusters, phi, kmeans_iters, fit_samples, seed,
+                 size_exponent=0.0, min_cluster_frac=0.0):
         super().__init__(capacity, spec, device, host_bytes_per_slot=8 * (3 + n_clusters))  # the arrays below
         self.k, self.phi, self.kmeans_iters, self.fit_samples = n_clusters, phi, kmeans_iters, fit_samples
+        self.size_exponent, self.min_cluster_frac = size_exponent, min_cluster_frac  # the remedies; 0 = the paper
+        self.active = np.ones(n_clusters, dtype=bool)  # centroids in use (--hsp-min-cluster-frac drops some)
         self.rng = np.random.default_rng(seed)
         self.cluster = np.zeros(capacity, dtype=np.int64)
         self.priority = np.zeros(capacity, dtype=np.float64)
@@ -640,6 +688,7 @@ class ClusteredReplayBuffer(ReplayBuffer):
         self.assign_w = torch.zeros(self.storage.shape[1], self.k, device=self.device)
         self.assign_w[self.feat_idx] = (mu * inv_var).T
         self.assign_b = -0.5 * (mu.square() * inv_var).sum(1)
+        self.assign_b[torch.from_numpy(~self.active).to(self.device)] = -float("inf")  # dropped: never nearest
 
     def _remove(self, slot):
         c, pos = self.cluster[slot], self.where[slot]
@@ -667,7 +716,7 @@ class ClusteredReplayBuffer(ReplayBuffer):
 
     def sample_prioritized(self, batch_size: int):
         """Cluster by P(C_k), then a uniform member; returns (slots, IS weights [B])."""
-        p = hsp_cluster_probs(self.sums, self.counts)
+        p = hsp_cluster_probs(self.sums, self.counts, self.size_exponent)
         ks = self.rng.choice(self.k, size=batch_size, p=p)
         pos = (self.rng.random(batch_size) * self.counts[ks]).astype(np.int64)
         slots = self.members[ks, pos]
@@ -696,8 +745,11 @@ class ClusteredReplayBuffer(ReplayBuffer):
         self.feat_mean, self.feat_std = mean[self.feat_idx].float(), std[self.feat_idx].float().clamp(min=1e-6)
         fit = torch.from_numpy(self.rng.choice(n, size=min(n, self.fit_samples), replace=False)).to(self.device)
         centroids = kmeans(self.features(self.storage.index_select(0, fit)).cpu(), self.k, self.kmeans_iters, self.rng)
+        self.active[:] = True
         self._set_fit(self.feat_mean, self.feat_std, centroids.to(self.device))
         labels = np.concatenate([self.nearest(self.storage[s : min(n, s + 100_000)]) for s in range(0, n, 100_000)])
+        if self.min_cluster_frac > 0:
+            labels = self.merge_small_clusters(labels)
         order = np.argsort(labels, kind="stable")
         self.counts = np.bincount(labels, minlength=self.k).astype(np.int64)
         self.sums = np.bincount(labels, weights=self.priority[:n], minlength=self.k)
@@ -707,10 +759,33 @@ class ClusteredReplayBuffer(ReplayBuffer):
         self.where[order] = np.arange(n) - starts[labels[order]]
         self.cluster[:n] = labels
 
+    def merge_small_clusters(self, labels: np.ndarray) -> np.ndarray:
+        """--hsp-min-cluster-frac F (our remedy, not the paper): while some cluster holds fewer than F of the
+        stored transitions, drop the smallest one's centroid; its members go to their nearest remaining
+        centroid, as every new transition will until the next refit. Empty clusters are dropped too."""
+        counts = np.bincount(labels, minlength=self.k)
+        while self.active.sum() > 1:
+            small = np.flatnonzero(self.active & (counts < self.min_cluster_frac * len(labels)))
+            if len(small) == 0:
+                break
+            dropped = small[np.argmin(counts[small])]
+            self.active[dropped] = False
+            self.assign_b[dropped] = -float("inf")
+            moved = np.flatnonzero(labels == dropped)
+            for s in range(0, len(moved), 100_000):
+                rows = torch.from_numpy(moved[s : s + 100_000]).to(self.device)
+                labels[moved[s : s + 100_000]] = self.nearest(self.storage.index_select(0, rows))
+            counts = np.bincount(labels, minlength=self.k)
+        return labels
+
+    def diagnostics(self) -> dict:
+        """hsp_sampling_diagnostics of the distribution the next batch is drawn from."""
+        return hsp_sampling_diagnostics(hsp_cluster_probs(self.sums, self.counts, self.size_exponent), self.counts, self.phi)
+
     def state_dict(self, with_data: bool) -> dict:
         """The fit (centroids, standardisation) and RNG always; the per-slot bookkeeping with the data."""
         state = {**super().state_dict(with_data), "centroids": self.centroids, "feat_mean": self.feat_mean,
-                 "feat_std": self.feat_std, "rng": self.rng.bit_generator.state}
+                 "feat_std": self.feat_std, "rng": self.rng.bit_generator.state, "active": self.active.copy()}
         if with_data:
             n = self.size
             state.update(cluster=self.cluster[:n].copy(), priority=self.priority[:n].copy(), counts=self.counts.copy(),
@@ -719,6 +794,7 @@ class ClusteredReplayBuffer(ReplayBuffer):
 
     def load_state_dict(self, state: dict):
         super().load_state_dict(state)
+        self.active[:] = state.get("active", True)  # checkpoints from before the remedies: every centroid
         if state["centroids"] is not None:  # checkpoints load on the CPU
             self._set_fit(*(state[k].to(self.device) for k in ("feat_mean", "feat_std", "centroids")))
         self.rng.bit_generator.state = state["rng"]
@@ -1287,7 +1363,8 @@ def main(args) -> None:
     agents = MATD3(spec, args, device)
     if args.hsp:
         rb = ClusteredReplayBuffer(args.buffer_size, spec, device, args.hsp_clusters, args.hsp_phi,
-                                   args.hsp_kmeans_iters, args.hsp_fit_samples, args.seed)
+                                   args.hsp_kmeans_iters, args.hsp_fit_samples, args.seed,
+                                   args.hsp_size_exponent, args.hsp_min_cluster_frac)
     else:
         rb = ReplayBuffer(args.buffer_size, spec, device)
     aep = AdaptiveExploration(spec.n, args.aep_window, args.aep_m, args.aep_eta_up, args.aep_eta_down,
@@ -1428,6 +1505,8 @@ def main(args) -> None:
                             writer.add_scalar(f"hsp/priority_cluster{k}", p, global_step)
                             writer.add_scalar(f"hsp/size_cluster{k}", size, global_step)
                         writer.add_scalar("hsp/is_weight_mean", weights.mean().item(), global_step)
+                        for key, value in rb.diagnostics().items():  # what the sampling does to the batch (issue 10)
+                            writer.add_scalar(f"hsp/{key}", value, global_step)
                     if ddu:
                         writer.add_scalar("ddu/actor_interval", interval, global_step)
                         writer.add_scalar("ddu/td_ewma", ddu.td_fast.item(), global_step)

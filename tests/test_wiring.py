@@ -1,0 +1,161 @@
+"""Wiring, not units: the scripts' own training loops (main) with recording doubles of their classes.
+
+Each test loads a script as a module, swaps one of its classes for a subclass that records what the
+loop passes to it, and runs the script's main() for a few hundred steps.
+"""
+import os
+import runpy
+import signal
+import sys
+
+import numpy as np
+import pytest
+import torch
+from helpers import ROOT
+
+FLAGS = ["--total-timesteps", "300", "--learning-starts", "64", "--batch-size", "32", "--buffer-size", "1000",
+         "--eval-every", "300", "--eval-episodes", "1"]
+
+
+def run_main(namespace, argv, cwd, monkeypatch):
+    monkeypatch.chdir(cwd)
+    handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    try:
+        namespace["main"](namespace["parse_args"](argv))
+    finally:  # main installs its own Ctrl-C handling
+        signal.signal(signal.SIGINT, handlers[0])
+        signal.signal(signal.SIGTERM, handlers[1])
+
+
+def load(script):
+    """The script's module globals, the ones its functions see (run_path itself returns a copy)."""
+    return runpy.run_path(os.path.join(ROOT, script), run_name="wiring")["main"].__globals__
+
+
+def test_hsp_gets_the_td_errors_of_the_batch_just_updated(tmp_path, monkeypatch):
+    ns = load("matd3_ahd.py")
+    log, learners = [], []
+
+    class RecordingBuffer(ns["ClusteredReplayBuffer"]):
+        def sample_prioritized(self, batch_size):
+            slots, weights = super().sample_prioritized(batch_size)
+            log.append(("sample", slots.clone(), weights.clone(), self.get(slots)["obs"].clone()))
+            return slots, weights
+
+        def update_priorities(self, slots, td):
+            log.append(("update", slots.clone(), td.clone()))
+            super().update_priorities(slots, td)
+
+        def add_prioritized(self, obs, act, rew, next_obs, done, td_error_fn):
+            before = torch.get_rng_state()
+            slot = super().add_prioritized(obs, act, rew, next_obs, done, td_error_fn)
+            after = torch.get_rng_state()
+            torch.set_rng_state(before)  # the same target-smoothing noise as the script's own call
+            expected = float(learners[0].td_errors(self.get(torch.tensor([slot]))).mean()) + 1e-6
+            torch.set_rng_state(after)
+            log.append(("add", slot, float(self.priority[slot]), expected))
+            return slot
+
+    class RecordingLearner(ns["MATD3"]):
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            learners.append(self)
+
+        def update_critic(self, batch, weights=None):
+            losses, td = super().update_critic(batch, weights)
+            log.append(("critic", batch["obs"].clone(), weights.clone(), td.clone()))
+            return losses, td
+
+    ns["ClusteredReplayBuffer"], ns["MATD3"] = RecordingBuffer, RecordingLearner
+    run_main(ns, [*FLAGS, "--hsp-refit-every", "100", "--hsp-fit-samples", "200"], tmp_path, monkeypatch)
+    adds = [e for e in log if e[0] == "add"]
+    assert len(adds) == 300
+    for _, slot, priority, expected in adds:  # a new transition's priority: its TD error under the current networks
+        assert priority == pytest.approx(expected, rel=1e-6)
+    steps = [e for e in log if e[0] != "add"]
+    assert len(steps) == 3 * (300 - 64)
+    for k in range(0, len(steps), 3):
+        sample, critic, update = steps[k : k + 3]
+        assert (sample[0], critic[0], update[0]) == ("sample", "critic", "update")
+        torch.testing.assert_close(critic[1], sample[3])  # the critic trains on the sampled slots' data
+        torch.testing.assert_close(critic[2], sample[2])  # with their IS weights
+        torch.testing.assert_close(update[1], sample[1])  # and their priorities become
+        torch.testing.assert_close(update[2], critic[3].mean(0))  # this update's |delta|, mean over agents
+
+
+@pytest.mark.parametrize("script", ["maddpg.py", "matd3.py", "matd3_ahd.py"])
+def test_the_loop_stores_terminations_not_truncations(script, tmp_path, monkeypatch):
+    """simple_spread only truncates (every stored done is 0); multi_robot_nav terminates on a collision
+    (some stored dones are 1, each on an episode's last step)."""
+    for env_id in ("simple_spread_v3", "multi_robot_nav"):
+        ns = load(script)
+        stored = []
+
+        class RecordingReplay(ns["ReplayBuffer"]):
+            def add(self, obs, act, rew, next_obs, done):
+                stored.append(np.asarray(done, dtype=np.float32).copy())
+                return super().add(obs, act, rew, next_obs, done)
+
+        ns["ReplayBuffer"] = RecordingReplay
+        if "ClusteredReplayBuffer" in ns:
+            class RecordingClustered(RecordingReplay, ns["ClusteredReplayBuffer"]):
+                pass
+
+            ns["ClusteredReplayBuffer"] = RecordingClustered
+        (tmp_path / env_id).mkdir(exist_ok=True)
+        run_main(ns, [*FLAGS, "--env-id", env_id, "--seed", "3"], tmp_path / env_id, monkeypatch)
+        done = np.array(stored)
+        assert len(done) == 300
+        if env_id == "simple_spread_v3":
+            assert done.sum() == 0  # 12 truncations at the 25-step limit, all bootstrapped
+        else:
+            assert done.sum() > 0 and set(np.unique(done)) <= {0.0, 1.0}
+
+
+def test_is_weights_reach_the_critic_loss():
+    ns = load("matd3_ahd.py")
+    env = ns["make_env"]("simple_spread_v3")
+    spec = ns["EnvSpec"](env)
+    args = ns["Args"]()
+    rb = ns["ReplayBuffer"](64, spec, "cpu")
+    rng = np.random.default_rng(0)
+    for _ in range(32):
+        rb.add(rng.normal(size=(spec.n, spec.obs_pad)), rng.uniform(-1, 1, (spec.n, spec.act_pad)),
+               rng.normal(size=spec.n), rng.normal(size=(spec.n, spec.obs_pad)), np.zeros(spec.n))
+    batch = rb.get(torch.arange(32))
+    weights = torch.from_numpy(rng.uniform(0.1, 1.0, 32)).float()
+    torch.manual_seed(0)
+    learners = [ns["MATD3"](spec, args, "cpu") for _ in range(3)]
+    for other in learners[1:]:
+        ns["load_learner_state"](other, ns["learner_state"](learners[0]))
+    hand, weighted, unit = learners
+    torch.manual_seed(1)  # the same target-smoothing noise in all three
+    y = hand.td_target(batch)
+    x = hand.joint(batch["obs"], batch["act"]).expand(spec.n, -1, -1)
+    q = torch.cat([hand.qf1(x), hand.qf2(x)]).squeeze(-1)
+    expected = (weights * (q - y.repeat(2, 1)) ** 2).mean(1).detach()  # mean(w (y - Q)^2) per critic
+    torch.manual_seed(1)
+    loss_w, _ = weighted.update_critic(batch, weights)
+    torch.manual_seed(1)
+    loss_1, _ = unit.update_critic(batch, None)
+    torch.testing.assert_close(loss_w, expected)
+    assert not torch.allclose(loss_w, loss_1)
+    changed = [not torch.equal(a, b) for a, b in zip(weighted.qf1.parameters(), unit.qf1.parameters())]
+    assert all(changed)  # a different gradient step
+
+
+def test_hsp_diagnostics_reach_tensorboard(tmp_path, monkeypatch):
+    from helpers import run_dir, tb_scalars
+
+    ns = load("matd3_ahd.py")
+    run_main(ns, [*FLAGS, "--hsp-refit-every", "100", "--hsp-fit-samples", "200", "--hsp-min-cluster-frac", "0.05"],
+             tmp_path, monkeypatch)
+    scalars = tb_scalars(run_dir(tmp_path))
+    for key in ("batch_share_max", "min_cluster_frac", "oversampling_max", "ess_frac", "ess_frac_is"):
+        values = scalars[f"hsp/{key}"]
+        assert len(values) == 2 and all(np.isfinite(values)), key
+    assert "_minfrac0.05" in run_dir(tmp_path)
+
+
+if __name__ == "__main__":
+    sys.exit(pytest.main([__file__]))
