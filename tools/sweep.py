@@ -1,4 +1,4 @@
-"""Run every (algorithm, env id, seed) of a sweep with local worker processes; resumable across sessions.
+"""Run every (algorithm, env id, seed) of a sweep with local worker processes or on Slurm; resumable across sessions.
 
     python tools/sweep.py sweeps/paper_first.json --workers 2
     python tools/sweep.py sweeps/paper_first.json --dry-run      # what would run, and from which step
@@ -34,16 +34,51 @@ Ctrl-C or SIGTERM: every running training is asked to stop (it writes its checkp
 with status 75, "stopped early"), the sweep waits for them and exits non-zero; rerun the command
 to go on. A second Ctrl-C aborts the trainings without a checkpoint (they resume from their last
 periodic one). Every run uses `--threads 1`.
+
+On a Slurm cluster, the same sweep file with one flag (`--backend local`, the default, is the above):
+
+    python tools/sweep.py sweeps/paper_first.json --backend slurm --partition cpu --time-limit 240
+    python tools/sweep.py sweeps/paper_first.json --backend slurm --status    # finished/running/queued/failed
+
+submits every run that is neither finished nor queued or running as one task of a job array
+(`sbatch --array=0-N%K`, one CPU each, job name `sweep-<out>-<hash>`, the same for every submission
+of the sweep). Each task runs `tools/sweep.py --run-task RUNS INDEX`, which does for its run exactly
+what the local backend does: lock its scratch folder, start or resume the training, wait, publish
+it with DONE. A submission keeps all it needs in `<out>/.slurm/<time>/`: the batch script `job.sh`,
+`runs.json` (array index -> run, so editing the sweep file later changes no submitted task) and
+`logs/<index>.log`. The scratch and out folders must be on a filesystem every node sees (the
+default ~/.cache and the repository usually are: the shared home); Python and the repository are
+used at the paths they have on the submitting machine.
+
+Preemption and time limits: tasks are submitted with `--requeue` and `--signal=B:USR1@120`. Two
+minutes before the time limit Slurm sends USR1 to the task (only to it, `B:`); the task asks its
+training to stop (SIGTERM: it writes its checkpoint and exits 75) and requeues itself (`scontrol
+requeue`), so it starts again later from that checkpoint. Slurm's own SIGTERM (scancel, preemption,
+the time limit itself) reaches every process of the job, the training included, which checkpoints
+and stops; the task does not forward it (a second SIGTERM would abort the training without a
+checkpoint). A preempted task is requeued by Slurm (`--requeue`); a cancelled or failed one is
+resubmitted by rerunning the submit command, and resumes from its checkpoint. A rerun never
+resubmits what is finished or still queued or running (`squeue --name`), nor overwrites anything
+published.
+
+Why a generated batch script and not submitit: no new dependency; the DONE markers and `squeue`
+are all the state this needs, while submitit's job.result() waits forever for a job that died
+without a result where Slurm has no accounting to tell it so; and the script is there to read, to
+run by hand (`sbatch job.sh`) or to fit a site's rules (`--sbatch-arg=--account=...`).
 """
 import argparse
 import csv
 import fcntl
+import getpass
 import glob
 import hashlib
 import json
 import os
+import re
+import shlex
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -53,6 +88,7 @@ DEFAULT_TOTAL = 500_000  # the scripts' default --total-timesteps
 EXIT_STOPPED = 75  # the scripts' exit status for "stopped early, checkpoint written"
 # flags that manage a run without changing its numbers: not part of its identity
 MANAGEMENT = {"--threads": 1, "--checkpoint-every": 1, "--checkpoint-buffer": 0, "--save-model": 0, "--total-timesteps": 1}
+SLURM_MIN_MINUTES = 5  # Slurm's USR1 comes 2 min before a task's time limit: it needs time to start and checkpoint
 
 
 def default_scratch():
@@ -300,21 +336,54 @@ def finish(run):
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("sweep", help="the sweep file (JSON)")
-    parser.add_argument("--workers", type=int, default=1, help="runs at a time, one process (one core) each")
+    parser.add_argument("sweep", nargs="?", help="the sweep file (JSON)")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="runs at a time, one process (one core) each (local backend)")
     parser.add_argument("--out", default=None, help="output folder (default: the sweep file's 'out')")
-    parser.add_argument("--scratch", default=None, help=f"where runs train and keep checkpoints (default: {default_scratch()})")
+    parser.add_argument("--scratch", default=None, help="where runs train and keep checkpoints (default: "
+                        f"{default_scratch()}); with --backend slurm on a filesystem every node sees")
     parser.add_argument("--checkpoint-every", type=int, default=10_000, help="env steps between a run's checkpoints")
-    parser.add_argument("--dry-run", action="store_true", help="print what would run, and from which step, and exit")
+    parser.add_argument("--dry-run", action="store_true",
+                        help="print what would run (or be submitted), and from which step, and exit")
+    parser.add_argument("--backend", choices=["local", "slurm"], default="local",
+                        help="local worker processes (default), or one Slurm job array")
+    slurm = parser.add_argument_group("--backend slurm")
+    slurm.add_argument("--status", action="store_true",
+                       help="print finished/running/queued/failed per task and algorithm, and exit")
+    slurm.add_argument("--partition", help="the partition to submit to (default: the cluster's default)")
+    slurm.add_argument("--time-limit", type=int, metavar="MIN",
+                       help=f"each task's time limit in minutes, at least {SLURM_MIN_MINUTES} (default: the "
+                       "partition's); a task stopped by it resumes from its checkpoint")
+    slurm.add_argument("--cpus-per-run", type=int, default=1, metavar="N",
+                       help="CPUs per task (default 1; the training uses one thread)")
+    slurm.add_argument("--mem-per-run", type=float, metavar="G",
+                       help="memory per task in GB (default: the partition's)")
+    slurm.add_argument("--max-concurrent", type=int, metavar="K",
+                       help="at most K tasks of this submission running at once (default: no limit)")
+    slurm.add_argument("--sbatch-arg", action="append", default=[], metavar="ARG",
+                       help="one more sbatch option, e.g. --sbatch-arg=--account=lab (repeatable)")
+    slurm.add_argument("--run-task", nargs=2, metavar=("RUNS", "INDEX"), help=argparse.SUPPRESS)  # what a task runs
     cli = parser.parse_args(argv)
+    if cli.run_task:
+        return run_task(cli.run_task[0], int(cli.run_task[1]))
+    if cli.sweep is None:
+        parser.error("the following arguments are required: sweep")
     if cli.workers < 1:
         sys.exit("error: --workers must be at least 1")
     if cli.checkpoint_every < 1:
         sys.exit("error: --checkpoint-every must be at least 1")
+    if cli.backend == "slurm":
+        check_slurm_flags(cli)
+    elif cli.status or cli.partition or cli.time_limit or cli.mem_per_run or cli.max_concurrent or cli.sbatch_arg \
+            or cli.cpus_per_run != 1:
+        sys.exit("error: --status, --partition, --time-limit, --cpus-per-run, --mem-per-run, --max-concurrent and "
+                 "--sbatch-arg are for --backend slurm")
     sweep = load_sweep(cli.sweep)
-    out = cli.out or os.path.join(ROOT, sweep["out"])
+    out = os.path.abspath(cli.out or os.path.join(ROOT, sweep["out"]))
     scratch = os.path.abspath(cli.scratch or default_scratch())
     runs = plan(sweep, out, scratch)
+    if cli.status:
+        return slurm_status(runs, out)
     changed = [r.name for r in runs if r.published_args() is not None
                and strip_management(r.published_args()) != strip_management(r.args)]
     if changed:
@@ -328,14 +397,15 @@ def main(argv=None):
     if beyond:
         sys.exit(f"error: {beyond[0].work_dir} holds a checkpoint at step {beyond[0].start_step}, beyond the sweep's "
                  f"budget {beyond[0].total}; pass another --scratch (nothing was changed)")
+    if cli.backend == "slurm":
+        return slurm_submit(cli, sweep, runs, todo, out, scratch)
     rates = measured_rate(out)
     print(f"{len(runs)} runs in {out}: {len(runs) - len(todo)} finished, 0 running, {len(todo)} to run; "
           f"{eta_text([(r, r.total - r.start_step) for r in todo], rates, cli.workers)} with {cli.workers} worker(s)",
           flush=True)
     if cli.dry_run:
         for r in todo:
-            how = f"resume from step {r.start_step}" if r.start_step else "from step 0"
-            print(f"{r.name}: {how} to {r.total} (scratch {r.work_dir})")
+            print(f"{r.name}: {how_it_starts(r)} (scratch {r.work_dir})")
         return 0
     os.makedirs(out, exist_ok=True)
     shutil.copy(cli.sweep, os.path.join(out, "sweep.json"))
@@ -345,6 +415,11 @@ def main(argv=None):
     finally:
         signal.signal(signal.SIGINT, handlers[0])
         signal.signal(signal.SIGTERM, handlers[1])
+
+
+def how_it_starts(run):
+    start = f"resume from step {run.start_step}" if run.start_step else "from step 0"
+    return f"{start} to {run.total}"
 
 
 def run_all(runs, todo, out, rates, cli):
@@ -381,6 +456,275 @@ def run_all(runs, todo, out, rates, cli):
         return interrupt.status()
     print(f"sweep finished in {(time.time() - t0) / 60:.1f} min; {len(failed)} failed", flush=True)
     return 1 if failed else 0
+
+
+# ----------------------------------------------------------------------------------------------
+# The Slurm backend: submit the unfinished runs as one job array; each task runs one run (--run-task).
+
+NO_SBATCH = ("error: --backend slurm needs Slurm's sbatch, which is not on PATH: run this on the cluster's login node "
+             "(some need `module load slurm`), or start a one-node Slurm here with `sudo tools/slurm_local.sh up`")
+RUNNING = {"RUNNING", "COMPLETING", "CONFIGURING", "SUSPENDED", "STOPPED", "SIGNALING", "STAGE_OUT", "RESIZING"}
+
+
+def job_name(out):
+    """The Slurm job name of every submission publishing to `out`: how squeue finds the sweep's tasks."""
+    return f"sweep-{os.path.basename(out.rstrip(os.sep))}-{hashlib.sha1(out.encode()).hexdigest()[:6]}"
+
+
+def slurm(*cmd):
+    """Run a Slurm command and return its stdout; a one-line error exit if it fails."""
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    except FileNotFoundError:
+        sys.exit(NO_SBATCH)
+    if proc.returncode != 0:
+        last = (proc.stderr.strip() or proc.stdout.strip() or f"exit {proc.returncode}").splitlines()[-1]
+        sys.exit(f"error: {cmd[0]}: {last}")
+    return proc.stdout
+
+
+def check_slurm_flags(cli):
+    """The one-line errors of --backend slurm, before anything is submitted."""
+    if cli.time_limit is not None and cli.time_limit < SLURM_MIN_MINUTES:
+        sys.exit(f"error: --time-limit is in minutes and must be at least {SLURM_MIN_MINUTES} (a task is warned 2 "
+                 "minutes before its limit to write its checkpoint)")
+    if cli.max_concurrent is not None and cli.max_concurrent < 1:
+        sys.exit("error: --max-concurrent must be at least 1")
+    if cli.cpus_per_run < 1:
+        sys.exit("error: --cpus-per-run must be at least 1")
+    if cli.mem_per_run is not None and cli.mem_per_run <= 0:
+        sys.exit("error: --mem-per-run (GB) must be positive")
+    if shutil.which("sbatch") is None:
+        sys.exit(NO_SBATCH)
+    if cli.partition is not None:
+        partitions = slurm("sinfo", "-h", "-o", "%R").split()
+        if cli.partition not in partitions:
+            sys.exit(f"error: unknown partition '{cli.partition}'; this cluster has: "
+                     f"{', '.join(sorted(set(partitions)))}")
+
+
+def task_run(submission, index):
+    """The Run of array task `index` of a submission (its runs.json)."""
+    env_id, label, seed = submission["runs"][index]
+    return Run(submission["out"], submission["scratch"], env_id, label, submission["algorithms"][label],
+               submission["flags"], seed)
+
+
+def submissions(out):
+    """Every submission of the sweep, oldest first: [(its folder, its runs.json)]."""
+    found = []
+    for path in glob.glob(os.path.join(out, ".slurm", "*", "runs.json")):
+        try:
+            with open(path) as f:
+                found.append((os.path.dirname(path), json.load(f)))
+        except (OSError, ValueError):
+            continue
+    return sorted(found, key=lambda s: s[1]["submitted"])
+
+
+def slurm_queue(out):
+    """{run name: its Slurm state} of the sweep's tasks that are queued or running (squeue by the job name)."""
+    lines = slurm("squeue", "-h", "-r", "--name", job_name(out), "-u", getpass.getuser(), "-o", "%F %K %T %o")
+    loaded, queue = {}, {}
+    for line in lines.splitlines():
+        array_id, index, state, script = line.split(" ", 3)
+        folder = os.path.dirname(os.path.normpath(script))  # the submission's folder, which holds job.sh
+        if folder not in loaded:
+            try:
+                with open(os.path.join(folder, "runs.json")) as f:
+                    loaded[folder] = json.load(f)
+            except (OSError, ValueError):
+                loaded[folder] = None
+                print(f"warning: job {array_id} has no {folder}/runs.json: its tasks are not counted", flush=True)
+        if loaded[folder] is not None and index.isdigit():
+            queue[task_run(loaded[folder], int(index)).name] = state
+    return queue
+
+
+def batch_script(cli, out, folder, n):
+    """The job array's batch script: one task per run, each running `sweep.py --run-task`."""
+    lines = ["#!/bin/bash",
+             f"# written by tools/sweep.py --backend slurm: {n} runs of {out}",
+             f"#SBATCH --job-name={job_name(out)}",
+             f"#SBATCH --array=0-{n - 1}" + (f"%{cli.max_concurrent}" if cli.max_concurrent else ""),
+             "#SBATCH --ntasks=1",
+             f"#SBATCH --cpus-per-task={cli.cpus_per_run}",
+             f"#SBATCH --output={folder}/logs/%a.log",
+             "# a requeued task goes on in the same log",
+             "#SBATCH --open-mode=append",
+             "# preempted, or its node failed: back into the queue, to resume from its checkpoint",
+             "#SBATCH --requeue",
+             "# two minutes before the time limit, USR1 to this script only: it checkpoints and requeues itself",
+             "#SBATCH --signal=B:USR1@120"]
+    if cli.partition:
+        lines.append(f"#SBATCH --partition={cli.partition}")
+    if cli.time_limit:
+        lines.append(f"#SBATCH --time={cli.time_limit}")
+    if cli.mem_per_run:
+        lines.append(f"#SBATCH --mem={round(cli.mem_per_run * 1024)}M")
+    task = [sys.executable, os.path.join(ROOT, "tools", "sweep.py"), "--run-task", os.path.join(folder, "runs.json")]
+    lines += ["", "exec " + " ".join(shlex.quote(x) for x in task) + ' "$SLURM_ARRAY_TASK_ID"', ""]
+    return "\n".join(lines)
+
+
+def slurm_submit(cli, sweep, runs, todo, out, scratch):
+    """Submit the runs of `todo` that are not queued or running yet as one job array; returns the exit status."""
+    queue = slurm_queue(out)
+    finished, todo = len(runs) - len(todo), [r for r in todo if r.name not in queue]
+    running = sum(state in RUNNING for state in queue.values())
+    print(f"{len(runs)} runs in {out}: {finished} finished, {running} running and {len(queue) - running} queued "
+          f"on Slurm, {len(todo)} to submit", flush=True)
+    if not todo:
+        return 0
+    if cli.dry_run:
+        for r in todo:
+            print(f"{r.name}: {how_it_starts(r)} (scratch {r.work_dir})")
+        print(batch_script(cli, out, os.path.join(out, ".slurm", "<time>"), len(todo)))
+        return 0
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    folder, k = os.path.join(out, ".slurm", stamp), 1
+    while os.path.exists(folder):  # two submissions in one second
+        k += 1
+        folder = os.path.join(out, ".slurm", f"{stamp}-{k}")
+    os.makedirs(os.path.join(folder, "logs"))
+    shutil.copy(cli.sweep, os.path.join(out, "sweep.json"))
+    submission = {"submitted": time.time(), "sweep_file": os.path.abspath(cli.sweep), "out": out, "scratch": scratch,
+                  "checkpoint_every": cli.checkpoint_every, "algorithms": sweep["algorithms"], "flags": sweep["flags"],
+                  "runs": [[r.env_id, r.label, r.seed] for r in todo]}
+    write_json(os.path.join(folder, "runs.json"), submission)
+    with open(os.path.join(folder, "job.sh"), "w") as f:
+        f.write(batch_script(cli, out, folder, len(todo)))
+    job_id = slurm("sbatch", "--parsable", *cli.sbatch_arg, os.path.join(folder, "job.sh")).strip().split(";")[0]
+    submission["job_id"] = job_id
+    write_json(os.path.join(folder, "runs.json"), submission)
+    limit = f", at most {cli.max_concurrent} at a time" if cli.max_concurrent else ""
+    tasks = "1 run as array task 0" if len(todo) == 1 else f"{len(todo)} runs as array tasks 0-{len(todo) - 1}"
+    print(f"submitted job {job_id} ({job_name(out)}): {tasks}{limit}; "
+          f"logs in {folder}/logs/; watch with --status", flush=True)
+    return 0
+
+
+def write_json(path, data):
+    with open(path + ".tmp", "w") as f:
+        json.dump(data, f, indent=1)
+    os.replace(path + ".tmp", path)
+
+
+def slurm_status(runs, out):
+    """Print finished / running / queued / failed (and not submitted) per task and algorithm; failed tasks' logs."""
+    queue = slurm_queue(out)
+    latest = {}  # run name -> (job id, log file) of its latest submission
+    for folder, submission in submissions(out):
+        for index in range(len(submission["runs"])):
+            log = os.path.join(folder, "logs", f"{index}.log")
+            latest[task_run(submission, index).name] = (f"{submission.get('job_id', '?')}_{index}", log)
+    states = ["finished", "running", "queued", "failed", "not submitted"]
+    counts, failed = {}, []
+    for r in runs:
+        if r.finished():
+            state = "finished"
+        elif r.name in queue:
+            state = "running" if queue[r.name] in RUNNING else "queued"
+        elif r.name in latest:
+            state = "failed"
+            failed.append(r)
+        else:
+            state = "not submitted"
+        counts.setdefault((r.env_id, r.label), dict.fromkeys(states, 0))[state] += 1
+    total = {s: sum(c[s] for c in counts.values()) for s in states}
+    print(f"{len(runs)} runs in {out} (Slurm job name {job_name(out)}): "
+          + ", ".join(f"{total[s]} {s}" for s in states))
+    w_task = max(len(env_id) for env_id in ["task", *(env_id for env_id, _ in counts)])
+    w_label = max(len(label) for label in ["algorithm", *(label for _, label in counts)])
+    print(f"{'task':<{w_task}}  {'algorithm':<{w_label}}  " + "  ".join(states))
+    for (env_id, label), c in counts.items():
+        print(f"{env_id:<{w_task}}  {label:<{w_label}}  " + "  ".join(f"{c[s]:>{len(s)}}" for s in states))
+    for r in failed:
+        job, log = latest[r.name]
+        print(f"failed: {r.name} (job {job}): {last_line(log)}; log {log}")
+    return 0
+
+
+def last_line(path):
+    """The last line of a task's log (what it said when it ended), without run_task's time/task/job prefix."""
+    try:
+        with open(path, errors="replace") as f:
+            lines = [line.strip() for line in f if line.strip()]
+    except OSError:
+        return "no log: it never started"
+    return re.sub(r"^\S+ \S+ task \d+ \S+ \(job \S+\): ", "", lines[-1]) if lines else "empty log"
+
+
+class TaskSignals:
+    """In an array task. USR1 (the time limit is 2 minutes away): ask the training to stop, once. SIGTERM
+    (scancel, preemption, the time limit): only noted, as Slurm sends it to the training too and a second
+    one would abort the training without a checkpoint."""
+
+    def __init__(self):
+        self.proc, self.time_up, self.terminated = None, False, False
+        signal.signal(signal.SIGUSR1, self.usr1)
+        signal.signal(signal.SIGTERM, self.term)
+
+    def usr1(self, signum, frame):
+        if not self.time_up and self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        self.time_up = True
+
+    def term(self, signum, frame):
+        self.terminated = True
+
+
+def run_task(runs_path, index):
+    """An array task (--run-task): run `index` of a submission as the local backend would; returns the exit status:
+    0 published, EXIT_STOPPED stopped with its checkpoint (requeued if the time limit was near), 1 failed."""
+    with open(runs_path) as f:
+        submission = json.load(f)
+    run = task_run(submission, index)
+
+    # this task's own job id: the bare SLURM_JOB_ID of one task can equal the whole array's id
+    job = f"{os.environ.get('SLURM_ARRAY_JOB_ID', '-')}_{os.environ.get('SLURM_ARRAY_TASK_ID', index)}"
+
+    def say(text):
+        print(f"{time.strftime('%Y-%m-%d %H:%M:%S')} task {index} {run.name} (job {job}): {text}", flush=True)
+
+    if run.finished():
+        say(f"already finished in {run.out_dir}; nothing to do")
+        return 0
+    published = run.published_args()
+    if published is not None and strip_management(published) != strip_management(run.args):
+        say(f"FAILED: {run.out_dir} was published with other flags; nothing was changed")
+        return 1
+    signals = TaskSignals()
+    if signals.terminated:
+        say("stopped by Slurm before it started")
+        return EXIT_STOPPED
+    proc = start(run, submission["checkpoint_every"])
+    if proc is None:
+        say(f"FAILED: its scratch folder {run.work_dir} is in use by another sweep")
+        return 1
+    signals.proc = proc
+    if signals.time_up:  # USR1 came while it started
+        proc.send_signal(signal.SIGTERM)
+    say(f"{how_it_starts(run)} on {socket.gethostname()}; training log {run.work_dir}/stdout.log")
+    proc.wait()
+    state = finish(run)
+    if state == "done":
+        say(f"done; published to {run.out_dir}")
+        return 0
+    if state == "failed":
+        with open(os.path.join(run.work_dir, "stdout.log"), errors="replace") as f:
+            print("".join(f.readlines()[-20:]), end="", flush=True)
+        say(f"FAILED: training exit {proc.returncode}; its log (end above): {run.work_dir}/stdout.log")
+        return 1
+    step = run.checkpoint()[1]
+    if signals.time_up and not signals.terminated:
+        say(f"stopped at step {step} before the time limit, checkpoint kept; requeued: it resumes from there")
+        requeue = subprocess.run(["scontrol", "requeue", job], capture_output=True, text=True)
+        if requeue.returncode != 0:
+            say(f"could not requeue ({requeue.stderr.strip()}); rerun the submit command to resume it")
+    else:
+        say(f"stopped at step {step}, checkpoint kept; rerun the submit command to resume it")
+    return EXIT_STOPPED
 
 
 if __name__ == "__main__":
