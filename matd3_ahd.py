@@ -1,9 +1,25 @@
-# MATD3_AHD (Wang et al., 2025): MATD3 plus AEP (adaptive exploration noise), HSP (clustered
-# prioritised replay) and DDU (dynamic actor-update delay), each behind its own flag, CleanRL style.
-# Reading of every open detail: SPEC.md sections 1-6 (Wang et al. 2025, Electronics 14(21):4181).
-# The three mechanisms read the same TD error, from the same critic update (the paper's co-evolution loop).
-# Blocks between "# --- shared: NAME ---" and "# --- end shared ---" are repeated verbatim in
-# maddpg.py and matd3.py (tests/test_shared_blocks.py keeps the copies identical).
+"""MATD3_AHD (Wang et al., 2025): MATD3 plus AEP, HSP and DDU, each behind its own flag, in one CleanRL-style file.
+
+Wang et al., "An Adaptive Exploration-Oriented Multi-Agent Co-Evolutionary Method Based on MATD3", Electronics
+14(21):4181. docs/reading.md says how we read every detail the paper leaves open; comments cite its sections.
+In reading order: `Args` (Table 5 and ours, section 2); `BatchedMLP` and `ReplayBuffer`; `MATD3`, the TD3 update
+(clipped double-Q target with smoothing, critic step, delayed actor step; section 3); then the three mechanisms,
+which all read the one TD error of each critic update (section 6):
+  - AEP, adaptive exploration noise (Section 3.1, Table 1): Eq. 6 `aep_threshold`, Eq. 7 `aep_sigma` (section 7);
+  - HSP, clustered prioritised replay (Section 3.2, Table 2): Eq. 8 and Eq. 9 `hsp_cluster_probs`, Eq. 10 to
+    Eq. 12 `hsp_is_weights`, k-means and the bookkeeping in `ClusteredReplayBuffer` (section 8);
+  - DDU, dynamic actor delay (Section 3.3, Tables 3-4): Eq. 13 in `DynamicDelay.update`, Table 3 `ddu_rule`
+    (section 9);
+and `main`, the co-evolution loop of Tables 1, 2 and 4: act, step, store, learn, evaluate.
+
+    python matd3_ahd.py                                  # all three mechanisms on simple_spread_v3
+    python matd3_ahd.py --no-hsp --no-ddu --env-id simple_speaker_listener_v4   # MATD3_AEP (section 10)
+    python matd3_ahd.py --hsp-size-exponent 1 --seed 2   # HSP with our size remedy (not the paper's)
+
+Everything below the `INFRASTRUCTURE` line is plumbing (flag checks, env padding, evaluation files,
+checkpoints and resume, signals) that a reader may skip.
+"""
+
 import contextlib
 import csv
 import dataclasses
@@ -28,342 +44,68 @@ from torch.utils.tensorboard import SummaryWriter
 
 @dataclass
 class Args:
-    exp_name: str = ""
-    """the name of this experiment (default: from the mechanism flags: matd3_ahd, matd3_aep, matd3_hsp_ddu, ...)"""
-    seed: int = 1
-    """seed of the experiment"""
-    torch_deterministic: bool = True
-    """if toggled, `torch.backends.cudnn.deterministic=True`"""
-    cuda: bool = False
-    """if toggled, use CUDA when available (64-64 MLPs are usually fastest on the CPU)"""
-    threads: int = 1
-    """number of torch CPU threads"""
-    save_model: bool = False
-    """whether to save the actors to `runs/{run_name}/{exp_name}.cleanrl_model`"""
-    eval_only: bool = False
-    """evaluate the actors of `--load` for `--eval-episodes` episodes and exit"""
-    load: str = ""
-    """path of a `.cleanrl_model` file (or a checkpoint) whose actors to load"""
-    checkpoint_every: int = 0
-    """write `runs/{run_name}/checkpoint.pt` every this many env steps (0: only when stopped)"""
-    checkpoint_buffer: bool = False
-    """include the replay buffer in checkpoints (needed for an exact resume)"""
-    resume: str = ""
-    """continue the run of this checkpoint, in its folder, with the flags it was started with"""
-    capture_video: bool = False
-    """write a GIF of the final evaluation's first episode (all episodes with `--eval-only`)"""
-
-    # Algorithm specific arguments (SPEC section 2, paper Table 5)
-    env_id: str = "simple_spread_v3"
-    """the id of the environment (an mpe2 task or `simple_spread_multigoal`)"""
-    total_timesteps: int = 500_000
-    """total env steps (one step = all agents act once)"""
-    buffer_size: int = 1_000_000
-    """the replay memory buffer size"""
-    batch_size: int = 1024
-    """the batch size of samples from the replay memory"""
-    learning_starts: int = 1024
-    """first update once the buffer holds more than this many transitions"""
-    actor_lr: float = 5e-4
-    """the learning rate of the actors' Adam"""
-    critic_lr: float = 5e-4
-    """the learning rate of the critics' Adam"""
-    gamma: float = 0.95
-    """the discount factor gamma"""
-    tau: float = 0.01
-    """target smoothing coefficient"""
-    max_grad_norm: float = 10.0
-    """gradient norm clip, per agent, for actors and critics"""
-    exploration_noise: float = 0.2
-    """initial std of the Gaussian exploration noise (in the [-1, 1] action space)"""
-    exploration_noise_final: float = 0.05
-    """exploration noise std at the end of the linear decay"""
-    exploration_noise_decay_steps: int = 300_000
-    """env steps of the linear decay; 0 keeps the noise fixed"""
-    policy_noise: float = 0.2
-    """std of the target policy smoothing noise"""
-    noise_clip: float = 0.5
-    """clip of the target policy smoothing noise"""
-    policy_frequency: int = 2
-    """actors and targets update every `policy_frequency` critic updates"""
-    eval_every: int = 1000
-    """evaluate the noiseless policy every this many env steps"""
-    eval_episodes: int = 5
-    """episodes per evaluation"""
-
-    # AEP: adaptive exploration policy (SPEC section 4, Eq. 6-7)
-    aep: bool = True
-    """adapt each agent's exploration noise std to its TD error (replaces the linear noise decay)"""
-    aep_window: int = 100
-    """K: the number of previous TD errors behind the threshold"""
-    aep_m: float = 1.0
-    """m: threshold s_t = mean + m * std of the window"""
-    aep_eta_up: float = 1 + 1e-5
-    """growth factor of sigma when the TD error exceeds the threshold"""
-    aep_eta_down: float = 1 - 1e-5
-    """decay factor of sigma otherwise"""
-    aep_sigma_max: float = 0.2
-    """upper bound of sigma, and its initial value"""
-    aep_sigma_min: float = 0.05
-    """lower bound of sigma"""
-    # HSP: hierarchical sampling policy (SPEC section 5, Eq. 8-12)
-    hsp: bool = True
-    """sample replay by k-means cluster priority (uniform inside a cluster) with IS weights"""
-    hsp_clusters: int = 8
-    """K: number of clusters"""
-    hsp_kmeans_iters: int = 10
-    """Lloyd iterations of each refit"""
-    hsp_fit_samples: int = 50_000
-    """stored transitions subsampled for each refit"""
-    hsp_refit_every: int = 10_000
-    """env steps between refits, from learning start on"""
-    hsp_phi: float = 0.4
-    """phi: importance-sampling exponent"""
+    # The task and MATD3 (docs/reading.md sections 1-3; the paper's Table 5)
+    env_id: str = "simple_spread_v3"  # the id of the environment (an mpe2 task or `simple_spread_multigoal`)
+    total_timesteps: int = 500_000  # total env steps (one step = all agents act once)
+    seed: int = 1  # seed of the experiment
+    buffer_size: int = 1_000_000  # the replay memory buffer size
+    batch_size: int = 1024  # the batch size of samples from the replay memory
+    learning_starts: int = 1024  # first update once the buffer holds more than this many transitions
+    actor_lr: float = 5e-4  # the learning rate of the actors' Adam
+    critic_lr: float = 5e-4  # the learning rate of the critics' Adam
+    gamma: float = 0.95  # the discount factor gamma
+    tau: float = 0.01  # target smoothing coefficient
+    max_grad_norm: float = 10.0  # gradient norm clip, per agent, for actors and critics
+    exploration_noise: float = 0.2  # initial std of the Gaussian exploration noise (in the [-1, 1] action space)
+    exploration_noise_final: float = 0.05  # exploration noise std at the end of the linear decay
+    exploration_noise_decay_steps: int = 300_000  # env steps of the linear decay; 0 keeps the noise fixed
+    policy_noise: float = 0.2  # std of the target policy smoothing noise
+    noise_clip: float = 0.5  # clip of the target policy smoothing noise
+    policy_frequency: int = 2  # actors and targets update every `policy_frequency` critic updates
+    eval_every: int = 1000  # evaluate the noiseless policy every this many env steps
+    eval_episodes: int = 5  # episodes per evaluation
+    # AEP: adaptive exploration policy (docs/reading.md section 7, Eq. 6 and Eq. 7)
+    aep: bool = True  # adapt each agent's exploration noise std to its TD error (replaces the linear noise decay)
+    aep_window: int = 100  # K: the number of previous TD errors behind the threshold
+    aep_m: float = 1.0  # m: threshold s_t = mean + m * std of the window
+    aep_eta_up: float = 1 + 1e-5  # growth factor of sigma when the TD error exceeds the threshold
+    aep_eta_down: float = 1 - 1e-5  # decay factor of sigma otherwise
+    aep_sigma_max: float = 0.2  # upper bound of sigma, and its initial value
+    aep_sigma_min: float = 0.05  # lower bound of sigma
+    # HSP: hierarchical sampling policy (docs/reading.md section 8, Eq. 8 to Eq. 12)
+    hsp: bool = True  # sample replay by k-means cluster priority (uniform inside a cluster) with IS weights
+    hsp_clusters: int = 8  # K: number of clusters
+    hsp_kmeans_iters: int = 10  # Lloyd iterations of each refit
+    hsp_fit_samples: int = 50_000  # stored transitions subsampled for each refit
+    hsp_refit_every: int = 10_000  # env steps between refits, from learning start on
+    hsp_phi: float = 0.4  # phi: importance-sampling exponent
     hsp_size_exponent: float = 0.0
-    """remedy, not the paper: P(C_k) ~ |C_k|^BETA * priority(C_k) instead of Eq. 9's priority(C_k) (0 = Eq. 9; 1 = each transition by its cluster's mean priority)"""
+    """remedy, not the paper: P(C_k) ~ |C_k|^BETA priority(C_k) instead of Eq. 9's priority(C_k)
+    (0 = Eq. 9; 1 = each transition by its cluster's mean priority)"""
     hsp_min_cluster_frac: float = 0.0
-    """remedy, not the paper: at each refit, clusters holding less than this fraction of the stored transitions are merged away (0 = the paper)"""
-    # DDU: dynamic delayed update (SPEC section 6, Eq. 13)
-    ddu: bool = True
-    """adapt the actor/target update interval (1-4) to the TD-error trend (replaces --policy-frequency)"""
-    ddu_alpha: float = 0.01
-    """EWMA factor of td_fast (td_slow uses alpha / 10)"""
-    ddu_period: int = 100
-    """training steps between interval changes"""
-    ddu_band: float = 0.05
-    """rho = td_fast / td_slow within 1 +- band counts as stable"""
-    ddu_low: float = 0.5
-    """stable and td_fast <= low * peak(td_slow): shorten the interval"""
+    """remedy, not the paper: at each refit, clusters holding less than this fraction of the stored
+    transitions are merged away (0 = the paper)"""
+    # DDU: dynamic delayed update (docs/reading.md section 9, Eq. 13)
+    ddu: bool = True  # adapt the actor/target update interval (1-4) to the TD-error trend (replaces --policy-frequency)
+    ddu_alpha: float = 0.01  # EWMA factor of td_fast (td_slow uses alpha / 10)
+    ddu_period: int = 100  # training steps between interval changes
+    ddu_band: float = 0.05  # rho = td_fast / td_slow within 1 +- band counts as stable
+    ddu_low: float = 0.5  # stable and td_fast <= low * peak(td_slow): shorten the interval
+    # Run management
+    exp_name: str = ""  # the name of this experiment (default: from the mechanism flags: matd3_ahd, matd3_hsp_ddu, ...)
+    torch_deterministic: bool = True  # if toggled, `torch.backends.cudnn.deterministic=True`
+    save_model: bool = False  # whether to save the actors to `runs/{run_name}/{exp_name}.cleanrl_model`
+    capture_video: bool = False  # write a GIF of the final evaluation's first episode (all with `--eval-only`)
+    checkpoint_every: int = 0  # write `runs/{run_name}/checkpoint.pt` every this many env steps (0: only when stopped)
+    checkpoint_buffer: bool = False  # include the replay buffer in checkpoints (needed for an exact resume)
+    resume: str = ""  # continue the run of this checkpoint, in its folder, with the flags it was started with
+    load: str = ""  # path of a `.cleanrl_model` file (or a checkpoint) whose actors to load
+    eval_only: bool = False  # evaluate the actors of `--load` for `--eval-episodes` episodes and exit
+    threads: int = 1  # number of torch CPU threads
+    cuda: bool = False  # if toggled, use CUDA when available (64-64 MLPs are usually fastest on the CPU)
 
 
-# --- shared: validation ---
-EVAL_SEED_OFFSET = 100_000  # the evaluation env's seed is --seed + this: its own stream
-
-
-def positive(v):
-    return v > 0
-
-
-def non_negative(v):
-    return v >= 0
-
-
-# What every numeric flag the scripts share may be: name -> (test, what it must be). Each script
-# adds its own flags to the table (RULES); check_args reads the table, then the relations between flags.
-COMMON_RULES = {
-    "seed": (lambda v: 0 <= v <= 2**32 - 1 - EVAL_SEED_OFFSET, f"must be in [0, {2**32 - 1 - EVAL_SEED_OFFSET}]"),
-    "threads": (lambda v: 1 <= v <= 1024, "must be in [1, 1024]"),
-    "checkpoint_every": (non_negative, "must be >= 0"),
-    "total_timesteps": (positive, "must be positive"),
-    "buffer_size": (positive, "must be positive"),
-    "batch_size": (positive, "must be positive"),
-    "learning_starts": (non_negative, "must be >= 0"),
-    "actor_lr": (positive, "must be positive"),
-    "critic_lr": (positive, "must be positive"),
-    "gamma": (lambda v: 0 <= v <= 1, "must be in [0, 1]"),
-    "tau": (lambda v: 0 < v <= 1, "must be in (0, 1]"),
-    "max_grad_norm": (positive, "must be positive"),
-    "exploration_noise": (non_negative, "must be >= 0"),
-    "exploration_noise_final": (non_negative, "must be >= 0"),
-    "exploration_noise_decay_steps": (non_negative, "must be >= 0"),
-    "policy_frequency": (positive, "must be positive"),
-    "eval_every": (positive, "must be positive"),
-    "eval_episodes": (positive, "must be positive"),
-}
-
-
-def fail(flag: str, why: str):
-    sys.exit(f"error: --{flag.replace('_', '-')} {why}")
-
-
-def check_args(args, rules: dict) -> None:
-    """Exit with a one-line message naming the flag on a bad value (never a traceback).
-
-    Every float flag must be finite and every numeric flag pass its entry of `rules`; then the
-    relations between flags and the files that flags name.
-    """
-    for name, value in vars(args).items():
-        if isinstance(value, float) and not math.isfinite(value):
-            fail(name, f"must be a finite number, got {value}")
-        if name in rules and not rules[name][0](value):
-            fail(name, f"{rules[name][1]}, got {value}")
-    if args.batch_size > args.buffer_size:
-        fail("batch_size", f"({args.batch_size}) must not exceed --buffer-size ({args.buffer_size})")
-    if args.exp_name and (args.exp_name in (".", "..") or any(c in args.exp_name for c in "/\\" + os.sep)):
-        fail("exp_name", f"must be a plain name (no path separator, not '..'), got {args.exp_name!r}")
-    if args.env_id not in KNOWN_ENV_IDS:
-        fail("env_id", f"'{args.env_id}' is unknown; known ids: {', '.join(KNOWN_ENV_IDS)}")
-    if args.eval_only and not args.load:
-        fail("eval_only", "needs --load PATH")
-    if args.load and not os.path.isfile(args.load):
-        fail("load", f"'{args.load}' is not a file")
-    if args.resume and not os.path.isfile(args.resume):
-        fail("resume", f"'{args.resume}' is not a file")
-
-
-def check_learning_starts(args) -> None:
-    """After the flags of each script (theirs name the problem first): a buffer that can never start learning."""
-    if args.learning_starts >= args.buffer_size:
-        fail("buffer_size", f"({args.buffer_size}) must exceed --learning-starts ({args.learning_starts}), "
-                            "or training never starts")
-
-
-def parse_args(argv) -> "Args":
-    """tyro's command line, with a one-line error for a value that is not a number, and integer-valued
-    scientific notation accepted for the integer flags (`--total-timesteps 1e5`)."""
-    kinds = {}
-    for f in dataclasses.fields(Args):
-        if f.type in (int, float, "int", "float"):
-            for flag in (f"--{f.name.replace('_', '-')}", f"--{f.name}"):
-                kinds[flag] = "int" if f.type in (int, "int") else "float"
-    out, previous = [], None
-    for token in argv:
-        flag, eq, value = token.partition("=")
-        flag, value = (flag, value) if eq else (previous, token)
-        if flag in kinds and not (not eq and token.startswith("--")):
-            try:
-                number = float(value)
-            except ValueError:
-                fail(flag[2:], f"needs {'an integer' if kinds[flag] == 'int' else 'a number'}, got {value!r}")
-            if kinds[flag] == "int" and not re.fullmatch(r"-?[0-9]+", value):
-                if not (math.isfinite(number) and number.is_integer()):
-                    fail(flag[2:], f"needs an integer, got {value!r}")
-                value = str(int(number))  # 1e5 -> 100000
-            token = f"{flag}={value}" if eq else value
-        out.append(token)
-        previous = token if not eq else None
-    return tyro.cli(Args, args=out)
-# --- end shared ---
-
-
-MECHANISM_RULES = {  # the HSP and DDU flags of SPEC sections 5-6
-    "hsp_clusters": (positive, "must be positive"),
-    "hsp_kmeans_iters": (positive, "must be positive"),
-    "hsp_fit_samples": (positive, "must be positive"),
-    "hsp_refit_every": (positive, "must be positive"),
-    "hsp_phi": (lambda v: 0 <= v <= 1, "must be in [0, 1]"),
-    "hsp_size_exponent": (lambda v: 0 <= v <= 1, "must be in [0, 1]"),
-    "hsp_min_cluster_frac": (lambda v: 0 <= v < 0.5, "must be in [0, 0.5)"),
-    "ddu_alpha": (lambda v: 0 < v < 1, "must be in (0, 1)"),
-    "ddu_period": (positive, "must be positive"),
-    "ddu_band": (non_negative, "must be >= 0"),
-    "ddu_low": (non_negative, "must be >= 0"),
-}
-
-
-def check_mechanism_args(args) -> None:
-    """The relations between the mechanism flags (each flag's own range: AEP_RULES, MECHANISM_RULES)."""
-    check_aep_args(args)
-    if args.hsp_clusters > args.buffer_size:
-        fail("hsp_clusters", f"({args.hsp_clusters}) must not exceed --buffer-size ({args.buffer_size})")
-    for name in ("hsp_size_exponent", "hsp_min_cluster_frac"):
-        if not args.hsp and getattr(args, name) != 0:
-            fail(name, "changes HSP's sampling, so it does nothing with --no-hsp")
-
-
-def default_exp_name(args) -> str:
-    """matd3_ahd with all three mechanisms, else matd3_ plus the ones that are on (matd3_none: none)."""
-    on = [name for name in ("aep", "hsp", "ddu") if getattr(args, name)]
-    name = "matd3_ahd" if len(on) == 3 else "matd3_" + ("_".join(on) or "none")
-    if args.hsp and args.hsp_size_exponent:
-        name += f"_beta{args.hsp_size_exponent:g}"
-    if args.hsp and args.hsp_min_cluster_frac:
-        name += f"_minfrac{args.hsp_min_cluster_frac:g}"
-    return name
-
-
-# --- shared: env helpers ---
-# mpe2 tasks with continuous actions (SPEC section 1); the paper's two are the default ones.
-MPE2_ENV_IDS = (
-    "simple_speaker_listener_v4",
-    "simple_spread_v3",
-    "simple_v3",
-    "simple_reference_v3",
-    "simple_adversary_v3",
-    "simple_crypto_v3",
-    "simple_push_v3",
-    "simple_tag_v3",
-    "simple_world_comm_v3",
-)
-MAX_CYCLES = 25
-# Extra env ids live in their own module next to the script, imported only when asked for:
-# env id -> (module, its parallel_env's arguments). The robot tasks keep their own 200-step limit.
-EXTRA_ENVS = {
-    "simple_spread_multigoal": ("simple_spread_multigoal", {"max_cycles": MAX_CYCLES}),
-    "multi_robot_nav": ("multi_robot_nav", {"map_name": "empty"}),
-    "multi_robot_nav_obstacles": ("multi_robot_nav", {"map_name": "obstacles"}),
-}
-KNOWN_ENV_IDS = MPE2_ENV_IDS + tuple(EXTRA_ENVS)
-
-
-def make_env(env_id: str, render_mode=None):
-    """A PettingZoo parallel env with continuous actions (mpe2: the 25-step limit, SPEC section 1)."""
-    if env_id in EXTRA_ENVS:
-        name, kwargs = EXTRA_ENVS[env_id]
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError:
-            sys.exit(f"error: --env-id {env_id} needs {name}.py next to this script")
-        return module.parallel_env(continuous_actions=True, render_mode=render_mode, **kwargs)
-    module = importlib.import_module(f"mpe2.{env_id}")
-    return module.parallel_env(continuous_actions=True, max_cycles=MAX_CYCLES, render_mode=render_mode)
-
-
-def episode_metrics(infos: dict, agent: str) -> dict:
-    """The env's own end-of-episode numbers, `infos[agent]["episode_metrics"]` (captures, success_rate, ...)."""
-    return infos.get(agent, {}).get("episode_metrics", {})
-
-
-def paper_return(env_id: str, team_return: float, n_agents: int, steps: int = MAX_CYCLES):
-    """The paper's (old OpenAI MPE) return scale, SPEC section 3; None where it is not defined."""
-    if env_id == "simple_spread_v3":
-        return 2.0 * team_return - n_agents * steps  # mpe2 reward = 0.5 global + 0.5 local; -1 self-collision
-    if env_id == "simple_speaker_listener_v4":
-        return team_return
-    return None
-
-
-class EnvSpec:
-    """Agent names, per-agent dims and the padded layout that the batched networks use."""
-
-    def __init__(self, env):
-        self.agents = list(env.possible_agents)
-        self.n = len(self.agents)
-        self.obs_dims = [int(np.prod(env.observation_space(a).shape)) for a in self.agents]
-        self.act_dims = [int(np.prod(env.action_space(a).shape)) for a in self.agents]
-        self.obs_pad, self.act_pad = max(self.obs_dims), max(self.act_dims)
-        self.act_low = [env.action_space(a).low.astype(np.float32) for a in self.agents]
-        self.act_high = [env.action_space(a).high.astype(np.float32) for a in self.agents]
-        # Positions of the true (unpadded) dims inside the flattened padded [n * pad] layout.
-        self.obs_idx = torch.tensor([i * self.obs_pad + k for i, d in enumerate(self.obs_dims) for k in range(d)])
-        self.act_idx = torch.tensor([i * self.act_pad + k for i, d in enumerate(self.act_dims) for k in range(d)])
-        self.homogeneous = len(set(self.obs_dims)) == 1 and len(set(self.act_dims)) == 1
-        self.critic_in = sum(self.obs_dims) + sum(self.act_dims)
-
-    def obs_array(self, obs: dict) -> np.ndarray:
-        """Observations dict -> zero-padded float32 array [n, obs_pad]."""
-        out = np.zeros((self.n, self.obs_pad), dtype=np.float32)
-        for i, a in enumerate(self.agents):
-            out[i, : self.obs_dims[i]] = obs[a]
-        return out
-
-    def env_actions(self, actions: np.ndarray) -> dict:
-        """[-1, 1] actions [n, act_pad] -> env actions `low + (a + 1) / 2 * (high - low)` (SPEC section 1)."""
-        return {
-            a: self.act_low[i] + (actions[i, : self.act_dims[i]] + 1.0) * 0.5 * (self.act_high[i] - self.act_low[i])
-            for i, a in enumerate(self.agents)
-        }
-
-
-def linear_schedule(start: float, end: float, duration: int, t: int) -> float:
-    """Linear noise decay of SPEC section 2; duration 0 keeps `start`."""
-    if duration <= 0:
-        return start
-    return start + min(t / duration, 1.0) * (end - start)
-# --- end shared ---
-
-
-# --- shared: networks ---
+# --- Networks: every agent's actor (or critic) is one member of a batched MLP (docs/reading.md section 2) ---
 class BatchedLinear(nn.Module):
     """`n` independent linear layers in one: weight [n, in, out], input [n, B, in] (one baddbmm)."""
 
@@ -373,7 +115,7 @@ class BatchedLinear(nn.Module):
         self.bias = nn.Parameter(torch.zeros(n, 1, out_features))
 
     def init_(self, in_dims, out_dims, gain: float = 1.0):
-        """Orthogonal init of each member's true [in_i, out_i] block, zeros in the padding (SPEC section 2)."""
+        """Orthogonal init of each member's true [in_i, out_i] block, zeros in the padding (reading.md section 2)."""
         with torch.no_grad():
             self.weight.zero_()
             self.bias.zero_()
@@ -409,7 +151,7 @@ class BatchedMLP(nn.Module):
 
 
 def clip_grad_norm_per_agent_(grads, max_norm: float, n_agents: int):
-    """torch.nn.utils.clip_grad_norm_ for every agent separately (SPEC section 2).
+    """torch.nn.utils.clip_grad_norm_ for every agent separately (docs/reading.md section 2).
 
     Every grads[k] has the n agents on dim 0 (the grads of Q1 and Q2 together clip as one per agent).
     """
@@ -431,65 +173,41 @@ def soft_update_(target: nn.Module, source: nn.Module, tau: float):
     torch._foreach_lerp_(list(target.parameters()), list(source.parameters()), tau)
 
 
-class NonFiniteLoss(Exception):
-    """A NaN or inf loss, caught before its optimiser step: the networks stay finite."""
+def linear_schedule(start: float, end: float, duration: int, t: int) -> float:
+    """The exploration noise std: linear from `start` to `end` over `duration` env steps, then flat; 0 keeps
+    `start` (docs/reading.md section 2)."""
+    if duration <= 0:
+        return start
+    return start + min(t / duration, 1.0) * (end - start)
 
 
-def check_finite(name: str, value: torch.Tensor):
-    if not bool(torch.isfinite(value).all()):
-        raise NonFiniteLoss(f"{name} {value.tolist()}")
-# --- end shared ---
-
-
-# --- shared: replay buffer ---
-def free_memory(device):
-    """Bytes available for new allocations on `device` (None where it cannot be told)."""
-    if device.type == "cuda":
-        return torch.cuda.mem_get_info(device)[0]
-    try:
-        with open("/proc/meminfo") as f:
-            return next(int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:"))
-    except (OSError, StopIteration, ValueError):
-        return None
-
-
-def check_buffer_memory(capacity: int, device_bytes_per_slot: int, host_bytes_per_slot: int, device):
-    """A one-line error naming --buffer-size when the replay buffer would not fit in memory."""
-    cpu, device = torch.device("cpu"), torch.device(device)
-    needs = [(capacity * device_bytes_per_slot, device), (capacity * host_bytes_per_slot, cpu)]
-    if device.type == "cpu":
-        needs = [(capacity * (device_bytes_per_slot + host_bytes_per_slot), cpu)]
-    for nbytes, where in needs:
-        free = free_memory(where)
-        if free is not None and nbytes > free:
-            sys.exit(f"error: --buffer-size {capacity} needs {nbytes / 2**30:.1f} GiB for the replay buffer on the "
-                     f"{where.type}, but {free / 2**30:.1f} GiB are free")
-
-
+# --- The replay buffer (docs/reading.md sections 1-2) ---
 class ReplayBuffer:
-    """Preallocated ring buffer; one row holds (obs, act, rew, next_obs, done) of all agents.
+    """Preallocated ring buffer; one row holds (obs, act, rew, next_obs, done) of all agents; uniform replay.
 
-    Obs and actions are stored zero-padded per agent ([n, pad]); actions in [-1, 1] (SPEC section 1).
-    A batch is one `index_select` of rows.
+    Obs and actions are stored zero-padded per agent ([n, pad]), actions in [-1, 1] (docs/reading.md section 1).
+    A batch is one `index_select` of rows. Its interface is the one HSP's ClusteredReplayBuffer has, so the
+    training loop never asks which buffer it has: `sample` returns (batch, IS weights, slots), here with unit
+    weights, and `update_priorities` and `scalars` have nothing to do.
     """
 
-    def __init__(self, capacity: int, spec: EnvSpec, device, host_bytes_per_slot: int = 0):
+    def __init__(self, capacity: int, spec, device, host_bytes_per_slot: int = 0):
         n = spec.n
-        sizes = {"obs": n * spec.obs_pad, "act": n * spec.act_pad, "rew": n, "next_obs": n * spec.obs_pad, "done": n}
-        self.slices, start = {}, 0
-        for key, size in sizes.items():
-            self.slices[key] = slice(start, start + size)
-            start += size
-        self.shapes = {"obs": (n, spec.obs_pad), "act": (n, spec.act_pad), "rew": (n,), "next_obs": (n, spec.obs_pad), "done": (n,)}
-        check_buffer_memory(capacity, 4 * start, host_bytes_per_slot, device)
-        self.storage = torch.empty(capacity, start, device=device)  # rows past `size` are never read
-        self.row = np.zeros(start, dtype=np.float32)
+        obs, act = (n, spec.obs_pad), (n, spec.act_pad)
+        self.shapes = {"obs": obs, "act": act, "rew": (n,), "next_obs": obs, "done": (n,)}
+        self.slices, width = {}, 0  # the columns of each field in a storage row
+        for key, shape in self.shapes.items():
+            self.slices[key] = slice(width, width + math.prod(shape))
+            width += math.prod(shape)
+        check_buffer_memory(capacity, 4 * width, host_bytes_per_slot, device)
+        self.storage = torch.empty(capacity, width, device=device)  # rows past `size` are never read
+        self.row = np.zeros(width, dtype=np.float32)
         self.capacity, self.device = capacity, device
-        self.pos, self.size = 0, 0
+        self.pos, self.size, self.draws = 0, 0, 0  # draws: batches sampled so far
 
     def add(self, obs, act, rew, next_obs, done) -> int:
         """Store one transition; returns the slot it went to."""
-        for key, value in (("obs", obs), ("act", act), ("rew", rew), ("next_obs", next_obs), ("done", done)):
+        for key, value in zip(self.shapes, (obs, act, rew, next_obs, done)):
             self.row[self.slices[key]] = np.asarray(value, dtype=np.float32).reshape(-1)
         slot = self.pos
         self.storage[slot].copy_(torch.from_numpy(self.row))
@@ -497,42 +215,146 @@ class ReplayBuffer:
         self.size = min(self.size + 1, self.capacity)
         return slot
 
-    def get(self, idx: torch.Tensor) -> dict:
-        rows = self.storage.index_select(0, idx)
-        return {k: rows[:, s].view(len(idx), *self.shapes[k]) for k, s in self.slices.items()}
+    def get(self, slots: torch.Tensor) -> dict:
+        rows = self.storage.index_select(0, slots)
+        return {k: rows[:, s].view(len(slots), *self.shapes[k]) for k, s in self.slices.items()}
 
-    def sample(self, batch_size: int) -> dict:
-        return self.get(torch.randint(0, self.size, (batch_size,), device=self.device))
+    def sample(self, batch_size: int):
+        """A uniform batch: (batch, IS weights (all 1), slots)."""
+        self.draws += 1
+        slots = torch.randint(0, self.size, (batch_size,), device=self.device)
+        return self.get(slots), torch.ones(batch_size, device=self.device), slots
+
+    def update_priorities(self, slots: torch.Tensor, td_abs: torch.Tensor):
+        """Uniform replay keeps no priorities."""
+
+    def scalars(self, weights: torch.Tensor) -> dict:
+        return {}  # uniform replay has nothing to log
 
     def state_dict(self, with_data: bool) -> dict:
-        return {"pos": self.pos, "size": self.size, "storage": self.storage[: self.size].cpu().clone()} if with_data else {}
+        if not with_data:
+            return {}
+        return {"pos": self.pos, "size": self.size, "storage": self.storage[: self.size].cpu().clone()}
 
     def load_state_dict(self, state: dict):
         if "storage" in state:  # a checkpoint written without --checkpoint-buffer leaves the buffer empty
             self.pos, self.size = state["pos"], state["size"]
             self.storage[: self.size].copy_(state["storage"])
-# --- end shared ---
 
 
-# --- shared: aep ---
-AEP_RULES = {
-    "aep_window": (lambda v: 2 <= v <= 1_000_000, "must be in [2, 1000000]"),
-    "aep_m": (non_negative, "must be >= 0"),
-    "aep_eta_up": (lambda v: v >= 1, "must be >= 1"),
-    "aep_eta_down": (lambda v: 0 < v <= 1, "must be in (0, 1]"),
-    "aep_sigma_max": (positive, "must be positive"),
-    "aep_sigma_min": (positive, "must be positive"),
-}
+# --- The learner: MATD3's update (docs/reading.md section 3) ---
+def td3_target(rew, done, next_q1, next_q2, gamma: float):
+    """Clipped double-Q target `y_i = r_i + gamma (1 - d) min(Q1'_i, Q2'_i)` (docs/reading.md section 3)."""
+    return rew + gamma * (1.0 - done) * torch.min(next_q1, next_q2)
 
 
-def check_aep_args(args) -> None:
-    """The relation between the AEP flags of SPEC section 4 (each flag's own range: AEP_RULES)."""
-    if args.aep_sigma_min > args.aep_sigma_max:
-        fail("aep_sigma_min", f"({args.aep_sigma_min}) must not exceed --aep-sigma-max ({args.aep_sigma_max})")
+def smoothed_target_actions(target_actions, policy_noise: float, noise_clip: float):
+    """Target policy smoothing: `clip(mu'(o') + clip(N(0, policy_noise), -c, c), -1, 1)` (docs/reading.md section 3)."""
+    noise = (torch.randn_like(target_actions) * policy_noise).clamp_(-noise_clip, noise_clip)
+    return (target_actions + noise).clamp_(-1.0, 1.0)
 
 
+class MATD3:
+    """All agents' actors and twin centralised critics, batched over agents (docs/reading.md section 3).
+
+    The same maths as one actor, two critics and two Adams per agent: `PerAgentMATD3` in benchmarks/sps.py,
+    the textbook statement, which tests/test_equivalence.py checks this class against.
+    """
+
+    def __init__(self, spec, args, device):
+        n = spec.n
+        self.spec, self.n, self.args, self.device = spec, n, args, device
+        self.actor = BatchedMLP(n, spec.obs_dims, spec.act_dims, tanh_out=True).to(device)
+        # Twin critics, each one network of n members; every critic sees all obs and actions.
+        self.qf1 = BatchedMLP(n, [spec.critic_in] * n, [1] * n).to(device)
+        self.qf2 = BatchedMLP(n, [spec.critic_in] * n, [1] * n).to(device)
+        self.target_actor = BatchedMLP(n, spec.obs_dims, spec.act_dims, tanh_out=True).to(device)
+        self.target_qf1 = BatchedMLP(n, [spec.critic_in] * n, [1] * n).to(device)
+        self.target_qf2 = BatchedMLP(n, [spec.critic_in] * n, [1] * n).to(device)
+        for target, net in ((self.target_actor, self.actor), (self.target_qf1, self.qf1), (self.target_qf2, self.qf2)):
+            target.load_state_dict(net.state_dict())
+        self.actor_params = list(self.actor.parameters())
+        self.qf_params = list(self.qf1.parameters()) + list(self.qf2.parameters())
+        self.actor_optimizer = make_adam(self.actor_params, args.actor_lr)
+        self.qf_optimizer = make_adam(self.qf_params, args.critic_lr)
+        self.obs_idx, self.act_idx = spec.obs_idx.to(device), spec.act_idx.to(device)
+        # Row of the critic input that holds agent i's k-th action dim (padded dims: row 0, masked out).
+        act_start = sum(spec.obs_dims) + np.cumsum([0] + spec.act_dims[:-1])
+        rows = [[act_start[i] + k if k < d else 0 for k in range(spec.act_pad)] for i, d in enumerate(spec.act_dims)]
+        self.own_rows = torch.tensor(rows, device=device)
+        self.own_mask = spec.act_mask.to(device)[..., None]  # [n, act_pad, 1]
+        self.agent_ids = torch.arange(n, device=device)[:, None]  # [n, 1]: picks agent i's critic weights
+
+    def joint(self, obs, act):
+        """Padded obs [..., n, obs_pad] and actions [..., n, act_pad] -> critic input [..., critic_in]."""
+        obs, act = obs.flatten(-2), act.flatten(-2)
+        if not self.spec.homogeneous:
+            obs, act = obs.index_select(-1, self.obs_idx), act.index_select(-1, self.act_idx)
+        return torch.cat([obs, act], dim=-1)
+
+    @torch.no_grad()
+    def td_target(self, batch):
+        """y [n, B] from the target actors (smoothed) and the twin target critics."""
+        n, args = self.n, self.args
+        next_act = self.target_actor(batch["next_obs"].transpose(0, 1))  # [n, B, act_pad]
+        next_act = smoothed_target_actions(next_act, args.policy_noise, args.noise_clip)
+        next_in = self.joint(batch["next_obs"], next_act.transpose(0, 1)).expand(n, -1, -1)
+        next_q1, next_q2 = self.target_qf1(next_in).squeeze(-1), self.target_qf2(next_in).squeeze(-1)  # [n, B]
+        return td3_target(batch["rew"].T, batch["done"].T, next_q1, next_q2, args.gamma)
+
+    @torch.no_grad()
+    def td_errors(self, batch):
+        """|y_i - Q1_i| [n, B] under the current networks, without a gradient step."""
+        q1 = self.qf1(self.joint(batch["obs"], batch["act"]).expand(self.n, -1, -1)).squeeze(-1)
+        return (q1 - self.td_target(batch)).abs()
+
+    def update_critic(self, batch, weights):
+        """One critic step, loss `mean(w (y - Q)^2)` per critic (w: IS weights [B], ones for uniform replay).
+
+        Returns the per-critic losses [2n] (Q1 rows, then Q2) and the TD error |y - Q1| [n, B] (docs/reading.md
+        section 6).
+        """
+        n, args = self.n, self.args
+        y = self.td_target(batch)  # [n, B]
+        q_in = self.joint(batch["obs"], batch["act"]).expand(n, -1, -1)
+        residual = torch.cat([self.qf1(q_in), self.qf2(q_in)]).squeeze(-1) - y.repeat(2, 1)  # [2n, B]
+        qf_loss = (residual.square() * weights).mean(1)  # [2n]
+        check_finite("critic_loss", qf_loss)  # before any step or mechanism reads the TD error
+        grads = torch.autograd.grad(qf_loss.sum(), self.qf_params)
+        clip_grad_norm_per_agent_(grads, args.max_grad_norm, n)
+        for p, g in zip(self.qf_params, grads):
+            p.grad = g
+        self.qf_optimizer.step()
+        return qf_loss.detach(), residual[:n].detach().abs()
+
+    def update_actor(self, batch):
+        """Actor loss i: `-Q1_i(s, a_1, .., mu_i(o_i), .., a_n)`, others' actions from the batch; then every
+        target network moves by tau (docs/reading.md section 3)."""
+        n = self.n
+        pi = self.actor(batch["obs"].transpose(0, 1))  # [n, B, act_pad]
+        # Agent i's action enters Q1_i's first layer linearly, so Q1_i's layer-1 pre-activation is the
+        # batch input's plus (pi_i - a_i) @ (the rows of W1_i that read agent i's action): the same
+        # maths as rebuilding the joint input per agent, without n copies of it.
+        layer1 = self.qf1.layers[0]
+        q_in = self.joint(batch["obs"], batch["act"]).expand(n, -1, -1)
+        w_own = layer1.weight[self.agent_ids, self.own_rows] * self.own_mask  # [n, act_pad, H]
+        h = torch.baddbmm(layer1(q_in), pi - batch["act"].transpose(0, 1), w_own)
+        q1 = self.qf1.forward_from_first(h)
+        actor_loss = -q1.mean(dim=(1, 2))  # [n]
+        check_finite("actor_loss", actor_loss)
+        grads = torch.autograd.grad(actor_loss.sum(), self.actor_params)
+        clip_grad_norm_per_agent_(grads, self.args.max_grad_norm, n)
+        for p, g in zip(self.actor_params, grads):
+            p.grad = g
+        self.actor_optimizer.step()
+        for target, net in ((self.target_actor, self.actor), (self.target_qf1, self.qf1), (self.target_qf2, self.qf2)):
+            soft_update_(target, net, self.args.tau)
+        return actor_loss.detach()
+
+
+# --- AEP: the adaptive exploration policy, Eq. 6 and Eq. 7 (docs/reading.md section 7) ---
 class AdaptiveExploration:
-    """AEP (Section 3.1, SPEC section 4): one Gaussian noise std per agent, driven by its TD error.
+    """AEP (Section 3.1): one Gaussian noise std per agent, driven by its TD error delta_i (docs/reading.md section 7).
 
     Keeps each agent's previous `window` TD errors; once they fill the window, every step compares
     delta_t with the threshold s_t of the window (taken before delta_t is pushed) and nudges sigma.
@@ -551,7 +373,9 @@ class AdaptiveExploration:
         """delta: [n_agents] mean |y_i - Q1_i| of this step's batch; returns the new sigma [n_agents]."""
         if self.count >= self.window:
             self.threshold = aep_threshold(self.history, self.m)
-            self.sigma = aep_sigma(self.sigma, delta, self.threshold, self.eta_up, self.eta_down, self.sigma_min, self.sigma_max)
+            self.sigma = aep_sigma(
+                self.sigma, delta, self.threshold, self.eta_up, self.eta_down, self.sigma_min, self.sigma_max
+            )
         self.history[self.count % self.window] = delta
         self.count += 1
         return self.sigma
@@ -572,12 +396,13 @@ def aep_threshold(history: torch.Tensor, m: float) -> torch.Tensor:
 
 def aep_sigma(sigma, delta, threshold, eta_up, eta_down, sigma_min, sigma_max):
     """Eq. 7: grow sigma by eta_up (capped at sigma_max) where delta_t > s_t, else shrink by eta_down (floored)."""
-    return torch.where(delta > threshold, (sigma * eta_up).clamp(max=sigma_max), (sigma * eta_down).clamp(min=sigma_min))
-# --- end shared ---
+    grown, shrunk = (sigma * eta_up).clamp(max=sigma_max), (sigma * eta_down).clamp(min=sigma_min)
+    return torch.where(delta > threshold, grown, shrunk)
 
 
+# --- HSP: the hierarchical sampling policy, Eq. 8 to Eq. 12 (docs/reading.md section 8) ---
 def hsp_cluster_probs(sums: np.ndarray, counts: np.ndarray, size_exponent: float = 0.0) -> np.ndarray:
-    """Eq. 8-9: priority(C_k) = mean member priority, P(C_k) = priority(C_k) / sum_j priority(C_j); empty: 0.
+    """Eq. 8: priority(C_k) = mean member priority; Eq. 9: P(C_k) = priority(C_k) / sum_j priority(C_j); empty: 0.
 
     With `size_exponent` BETA > 0 (--hsp-size-exponent, our remedy, not the paper) P(C_k) is proportional to
     |C_k|^BETA priority(C_k): under Eq. 9 a cluster's share of the batch does not depend on its size, so a
@@ -591,18 +416,18 @@ def hsp_cluster_probs(sums: np.ndarray, counts: np.ndarray, size_exponent: float
 
 
 def hsp_is_weights(p_cluster: np.ndarray, cluster_size: np.ndarray, n_stored: int, phi: float) -> np.ndarray:
-    """Eq. 10-12: P(t_i) = P(C_k) / |C_k| (uniform inside a cluster), w_i = (N P(t_i))^-phi, w_i /= max w."""
+    """Eq. 10: P(t_i) = P(C_k) / |C_k| (uniform in a cluster); Eq. 11: w_i = (N P(t_i))^-phi; Eq. 12: w_i /= max w."""
     w = (n_stored * p_cluster / cluster_size) ** -phi
     return w / w.max()
 
 
 def hsp_sampling_diagnostics(p_cluster: np.ndarray, counts: np.ndarray, phi: float) -> dict:
-    """What HSP's sampling does to the batch, in O(K) from the cluster sizes and P(C_k) (issue 10):
+    """What HSP's sampling does to the batch, in O(K) from the cluster sizes and P(C_k) (ours, not the paper):
 
     batch_share_max: the largest P(C_k); min_cluster_frac: the smallest non-empty |C_k| / N;
     oversampling_max: the largest N P(t_i) (1 = as often as uniform replay); ess_frac: the Kish effective
     sample size (sum P)^2 / sum P^2 of P(t_i) over the N stored transitions, divided by N; ess_frac_is: the
-    same for P(t_i) w_i, the weight each stored transition really gets in the IS-weighted loss (Eq. 11-12).
+    same for P(t_i) w_i, the weight each stored transition really gets in the IS-weighted loss (Eq. 11, Eq. 12).
     """
     filled = counts > 0
     n = counts.sum()
@@ -619,57 +444,73 @@ def hsp_sampling_diagnostics(p_cluster: np.ndarray, counts: np.ndarray, phi: flo
     }
 
 
-def kmeans(x: torch.Tensor, k: int, iters: int, rng: np.random.Generator) -> torch.Tensor:
-    """k-means++ seeding then `iters` Lloyd iterations on the rows of x; returns centroids [k, D].
+def kmeans(points: torch.Tensor, k: int, iters: int, rng: np.random.Generator) -> torch.Tensor:
+    """k-means++ seeding then `iters` Lloyd iterations on the rows of `points`; returns centroids [k, D].
 
     With fewer distinct points than k, the extra centroids repeat a point (their clusters stay empty).
     """
-    centroids = x[int(rng.integers(len(x)))].unsqueeze(0)
-    d2 = (x - centroids).square().sum(1)
+    centroids = points[int(rng.integers(len(points)))].unsqueeze(0)
+    d2 = (points - centroids).square().sum(1)
     for _ in range(1, k):
         p = d2.double().numpy()
         p = p / p.sum() if p.sum() > 0 else None  # D^2 weighting; uniform if every point is a centroid
-        nxt = x[int(rng.choice(len(x), p=p))].unsqueeze(0)
+        nxt = points[int(rng.choice(len(points), p=p))].unsqueeze(0)
         centroids = torch.cat([centroids, nxt])
-        d2 = torch.minimum(d2, (x - nxt).square().sum(1))
+        d2 = torch.minimum(d2, (points - nxt).square().sum(1))
     for _ in range(iters):
-        labels = torch.addmm(centroids.square().sum(1), x, centroids.T, alpha=-2).argmin(1)  # |x-c|^2 - |x|^2
+        labels = torch.addmm(centroids.square().sum(1), points, centroids.T, alpha=-2).argmin(1)  # |x-c|^2 - |x|^2
         counts = torch.bincount(labels, minlength=k)
-        sums = torch.zeros_like(centroids).index_add_(0, labels, x)
+        sums = torch.zeros_like(centroids).index_add_(0, labels, points)
         filled = counts > 0  # an emptied cluster keeps its centroid
         centroids[filled] = sums[filled] / counts[filled].unsqueeze(1)
     return centroids
 
 
 class ClusteredReplayBuffer(ReplayBuffer):
-    """HSP (Section 3.2, SPEC section 5): replay sampled by cluster priority, uniform inside a cluster.
+    """HSP (Section 3.2, Table 2): replay sampled by cluster priority, uniform inside a cluster (reading.md section 8).
 
-    Bookkeeping lives on the host in numpy: each slot's cluster and priority, each cluster's member
-    list (`members[k, :counts[k]]`, swap-remove on overwrite) and priority sum (float64). Sampling
-    and priority updates touch only the batch's slots: O(batch), never O(buffer).
+    `td_errors(batch)` is the learner's |y - Q1| [n, B]: a new transition's priority is its mean over agents under
+    the current networks (Table 2, steps 7-8). `sample` refits the clusters every `refit_every` batches, the first
+    time at learning start. Bookkeeping lives on the host in numpy: each slot's cluster and priority, each
+    cluster's member list (`members[k, :counts[k]]`, swap-remove on overwrite; `member_pos`: a slot's place in
+    it) and priority sum (float64). Sampling and priority updates touch only the batch's slots: O(batch).
     """
 
-    def __init__(self, capacity, spec, device, n_clusters, phi, kmeans_iters, fit_samples, seed,
-                 size_exponent=0.0, min_cluster_frac=0.0):
-        super().__init__(capacity, spec, device, host_bytes_per_slot=8 * (3 + n_clusters))  # the arrays below
-        self.k, self.phi, self.kmeans_iters, self.fit_samples = n_clusters, phi, kmeans_iters, fit_samples
+    def __init__(
+        self,
+        capacity,
+        spec,
+        device,
+        clusters,
+        phi,
+        kmeans_iters,
+        fit_samples,
+        seed,
+        refit_every=10_000,
+        td_errors=None,
+        size_exponent=0.0,
+        min_cluster_frac=0.0,
+    ):
+        super().__init__(capacity, spec, device, host_bytes_per_slot=8 * (3 + clusters))  # the arrays below
+        self.k, self.phi, self.kmeans_iters, self.fit_samples = clusters, phi, kmeans_iters, fit_samples
         self.size_exponent, self.min_cluster_frac = size_exponent, min_cluster_frac  # the remedies; 0 = the paper
-        self.active = np.ones(n_clusters, dtype=bool)  # centroids in use (--hsp-min-cluster-frac drops some)
+        self.refit_every, self.td_errors = refit_every, td_errors
+        self.active = np.ones(clusters, dtype=bool)  # centroids in use (--hsp-min-cluster-frac drops some)
         self.rng = np.random.default_rng(seed)
         self.cluster = np.zeros(capacity, dtype=np.int64)
         self.priority = np.zeros(capacity, dtype=np.float64)
-        self.where = np.zeros(capacity, dtype=np.int64)  # position of a slot in its cluster's member list
-        self.members = np.zeros((n_clusters, capacity), dtype=np.int64)
-        self.counts = np.zeros(n_clusters, dtype=np.int64)
-        self.sums = np.zeros(n_clusters, dtype=np.float64)
+        self.member_pos = np.zeros(capacity, dtype=np.int64)  # position of a slot in its cluster's member list
+        self.members = np.zeros((clusters, capacity), dtype=np.int64)
+        self.counts = np.zeros(clusters, dtype=np.int64)
+        self.sums = np.zeros(clusters, dtype=np.float64)
         self.centroids = None  # [k, D] in standardised feature space; None before the first fit
         self.feat_mean = self.feat_std = None
-        self.feat_idx = torch.cat([  # columns of a storage row that make the feature: obs, joint action, rewards
-            spec.obs_idx + self.slices["obs"].start, spec.act_idx + self.slices["act"].start,
-            torch.arange(self.slices["rew"].start, self.slices["rew"].stop)]).to(device)
+        cols = self.slices  # the columns of a storage row that make the feature: obs, joint action, rewards
+        obs_cols, act_cols = spec.obs_idx + cols["obs"].start, spec.act_idx + cols["act"].start
+        self.feat_idx = torch.cat([obs_cols, act_cols, torch.arange(cols["rew"].start, cols["rew"].stop)]).to(device)
 
     def features(self, rows: torch.Tensor) -> torch.Tensor:
-        """concat(all obs, joint action, all rewards) of storage rows, standardised (SPEC section 5)."""
+        """concat(all obs, joint action, all rewards) of storage rows, standardised (docs/reading.md section 8)."""
         return (rows.index_select(1, self.feat_idx) - self.feat_mean) / self.feat_std
 
     def nearest(self, rows: torch.Tensor) -> np.ndarray:
@@ -691,31 +532,41 @@ class ClusteredReplayBuffer(ReplayBuffer):
         self.assign_b[torch.from_numpy(~self.active).to(self.device)] = -float("inf")  # dropped: never nearest
 
     def _remove(self, slot):
-        c, pos = self.cluster[slot], self.where[slot]
+        c, pos = self.cluster[slot], self.member_pos[slot]
         last = self.members[c, self.counts[c] - 1]
-        self.members[c, pos], self.where[last] = last, pos
+        self.members[c, pos], self.member_pos[last] = last, pos
         self.counts[c] -= 1
         self.sums[c] -= self.priority[slot]
 
     def _append(self, slot, c, priority):
-        self.members[c, self.counts[c]], self.where[slot] = slot, self.counts[c]
+        self.members[c, self.counts[c]], self.member_pos[slot] = slot, self.counts[c]
         self.counts[c] += 1
         self.sums[c] += priority
         self.cluster[slot], self.priority[slot] = c, priority
 
-    def add_prioritized(self, obs, act, rew, next_obs, done, td_error_fn) -> int:
-        """Store a transition with priority |delta| + 1e-6 from `td_error_fn(batch of this slot)` (Table 2, steps 7-8)."""
+    def add(self, obs, act, rew, next_obs, done) -> int:
+        """Store a transition in its nearest cluster, its priority |delta| + 1e-6 its TD error now (Table 2, 7-8)."""
         overwrite = self.size == self.capacity
-        slot = self.add(obs, act, rew, next_obs, done)
+        slot = super().add(obs, act, rew, next_obs, done)
         if overwrite:
             self._remove(slot)
-        idx = torch.tensor([slot], device=self.device)
-        priority = float(td_error_fn(self.get(idx))) + 1e-6
-        self._append(slot, int(self.nearest(self.storage[idx])[0]), priority)
+        slots = torch.tensor([slot], device=self.device)
+        td_abs = self.td_errors(self.get(slots)).mean()  # the mean over agents (docs/reading.md section 6)
+        check_finite("stored_transition_td_error", td_abs)
+        self._append(slot, int(self.nearest(self.storage[slots])[0]), float(td_abs) + 1e-6)
         return slot
 
+    def sample(self, batch_size: int):
+        """HSP's batch: (batch, IS weights, slots); the clusters are refit first at learning start and every
+        `refit_every` batches after it (Table 2 step 10, on a schedule: docs/reading.md section 8)."""
+        if self.draws % self.refit_every == 0:
+            self.refit()
+        self.draws += 1
+        slots, weights = self.sample_prioritized(batch_size)
+        return self.get(slots), weights, slots
+
     def sample_prioritized(self, batch_size: int):
-        """Cluster by P(C_k), then a uniform member; returns (slots, IS weights [B])."""
+        """A cluster by P(C_k) (Eq. 9), then a uniform member (Eq. 10): (slots, IS weights [B]) (Eq. 11, Eq. 12)."""
         p = hsp_cluster_probs(self.sums, self.counts, self.size_exponent)
         ks = self.rng.choice(self.k, size=batch_size, p=p)
         pos = (self.rng.random(batch_size) * self.counts[ks]).astype(np.int64)
@@ -723,10 +574,10 @@ class ClusteredReplayBuffer(ReplayBuffer):
         w = hsp_is_weights(p[ks], self.counts[ks], self.size, self.phi)
         return torch.from_numpy(slots).to(self.device), torch.from_numpy(w).float().to(self.device)
 
-    def update_priorities(self, slots: torch.Tensor, td: torch.Tensor):
-        """New |delta| + 1e-6 for sampled slots; a slot drawn twice is counted once (its first draw)."""
-        slots, first = np.unique(slots.cpu().numpy(), return_index=True)
-        new = td.detach().cpu().double().numpy()[first] + 1e-6
+    def update_priorities(self, slots: torch.Tensor, td_abs: torch.Tensor):
+        """New |delta| + 1e-6 for sampled slots (Table 2, step 12); a slot drawn twice counts once (its first draw)."""
+        slots, first_draw = np.unique(slots.cpu().numpy(), return_index=True)
+        new = td_abs.detach().cpu().double().numpy()[first_draw] + 1e-6
         np.add.at(self.sums, self.cluster[slots], new - self.priority[slots])
         self.priority[slots] = new
 
@@ -756,7 +607,7 @@ class ClusteredReplayBuffer(ReplayBuffer):
         starts = np.concatenate([[0], np.cumsum(self.counts)[:-1]])
         for c in range(self.k):
             self.members[c, : self.counts[c]] = order[starts[c] : starts[c] + self.counts[c]]
-        self.where[order] = np.arange(n) - starts[labels[order]]
+        self.member_pos[order] = np.arange(n) - starts[labels[order]]
         self.cluster[:n] = labels
 
     def merge_small_clusters(self, labels: np.ndarray) -> np.ndarray:
@@ -778,18 +629,30 @@ class ClusteredReplayBuffer(ReplayBuffer):
             counts = np.bincount(labels, minlength=self.k)
         return labels
 
+    def cluster_priorities(self) -> np.ndarray:
+        return np.divide(self.sums, self.counts, out=np.zeros(self.k), where=self.counts > 0)
+
     def diagnostics(self) -> dict:
         """hsp_sampling_diagnostics of the distribution the next batch is drawn from."""
-        return hsp_sampling_diagnostics(hsp_cluster_probs(self.sums, self.counts, self.size_exponent), self.counts, self.phi)
+        p_cluster = hsp_cluster_probs(self.sums, self.counts, self.size_exponent)
+        return hsp_sampling_diagnostics(p_cluster, self.counts, self.phi)
+
+    def scalars(self, weights: torch.Tensor) -> dict:
+        """hsp/ for TensorBoard: each cluster's priority and size, the batch's mean IS weight, the diagnostics."""
+        out = {"hsp/is_weight_mean": weights.mean()}
+        for k, (priority, size) in enumerate(zip(self.cluster_priorities(), self.counts)):
+            out |= {f"hsp/priority_cluster{k}": priority, f"hsp/size_cluster{k}": size}
+        return out | {f"hsp/{key}": value for key, value in self.diagnostics().items()}
 
     def state_dict(self, with_data: bool) -> dict:
         """The fit (centroids, standardisation) and RNG always; the per-slot bookkeeping with the data."""
-        state = {**super().state_dict(with_data), "centroids": self.centroids, "feat_mean": self.feat_mean,
-                 "feat_std": self.feat_std, "rng": self.rng.bit_generator.state, "active": self.active.copy()}
+        state = {**super().state_dict(with_data), "centroids": self.centroids, "feat_mean": self.feat_mean}
+        state |= {"feat_std": self.feat_std, "rng": self.rng.bit_generator.state, "active": self.active.copy()}
         if with_data:
             n = self.size
-            state.update(cluster=self.cluster[:n].copy(), priority=self.priority[:n].copy(), counts=self.counts.copy(),
-                         sums=self.sums.copy(), members=[self.members[c, : self.counts[c]].copy() for c in range(self.k)])
+            state |= {"cluster": self.cluster[:n].copy(), "priority": self.priority[:n].copy()}
+            state |= {"counts": self.counts.copy(), "sums": self.sums.copy()}
+            state["members"] = [self.members[c, : self.counts[c]].copy() for c in range(self.k)]
         return state
 
     def load_state_dict(self, state: dict):
@@ -804,14 +667,12 @@ class ClusteredReplayBuffer(ReplayBuffer):
             self.counts[:], self.sums[:] = state["counts"], state["sums"]
             for c, members in enumerate(state["members"]):
                 self.members[c, : len(members)] = members
-                self.where[members] = np.arange(len(members))
-
-    def cluster_priorities(self) -> np.ndarray:
-        return np.divide(self.sums, self.counts, out=np.zeros(self.k), where=self.counts > 0)
+                self.member_pos[members] = np.arange(len(members))
 
 
+# --- DDU: the dynamic delayed update, Eq. 13 and Table 3 (docs/reading.md section 9) ---
 def ddu_rule(interval: int, td_fast: float, td_slow: float, td_peak: float, band: float, low: float) -> int:
-    """Table 3 (SPEC section 6): the actor interval after one period, from rho = td_fast / td_slow."""
+    """Table 3: the actor interval after one period, from rho = td_fast / td_slow (docs/reading.md section 9)."""
     rho = td_fast / td_slow
     if rho > 1 + band:  # rising or fluctuating: exploration phase, delay the actors more
         return min(interval + 1, 4)
@@ -821,50 +682,427 @@ def ddu_rule(interval: int, td_fast: float, td_slow: float, td_peak: float, band
 
 
 class DynamicDelay:
-    """DDU (Section 3.3, SPEC section 6): EWMA of the TD error sets the actor/target update interval.
+    """DDU (Section 3.3): EWMAs of the TD error set the actor/target update interval I_t (docs/reading.md section 9).
 
     The EWMAs stay on the device; the host reads them once per `period` training steps.
     """
 
-    def __init__(self, alpha, period, band, low, interval=2):
+    def __init__(self, alpha, period, band, low, interval=2, device="cpu"):
         self.alpha, self.period, self.band, self.low = alpha, period, band, low
-        self.interval = interval
+        self.interval, self.device = interval, device
         self.td_fast = self.td_slow = self.td_peak = None
         self.steps = 0
 
-    def update(self, td: torch.Tensor) -> int:
-        """td: this step's TD_t (mean over agents of delta_i); returns the interval I."""
+    def update(self, td_t: torch.Tensor) -> int:
+        """td_t: this step's TD_t (mean over agents of delta_i); returns the interval I_t."""
         if self.td_fast is None:  # both EWMAs start at the first TD_t
-            self.td_fast, self.td_slow, self.td_peak = td.clone(), td.clone(), td.clone()
+            self.td_fast, self.td_slow, self.td_peak = td_t.clone(), td_t.clone(), td_t.clone()
         else:
-            self.td_fast = self.alpha * td + (1 - self.alpha) * self.td_fast  # Eq. 13
-            self.td_slow = self.alpha / 10 * td + (1 - self.alpha / 10) * self.td_slow  # slow reference
+            self.td_fast = self.alpha * td_t + (1 - self.alpha) * self.td_fast  # Eq. 13
+            self.td_slow = self.alpha / 10 * td_t + (1 - self.alpha / 10) * self.td_slow  # slow reference
             self.td_peak = torch.maximum(self.td_peak, self.td_slow)
         self.steps += 1
         if self.steps % self.period == 0:
-            self.interval = ddu_rule(self.interval, float(self.td_fast), float(self.td_slow), float(self.td_peak), self.band, self.low)
+            fast, slow, peak = float(self.td_fast), float(self.td_slow), float(self.td_peak)
+            self.interval = ddu_rule(self.interval, fast, slow, peak, self.band, self.low)
         return self.interval
 
     def state_dict(self) -> dict:
         return {k: getattr(self, k) for k in ("interval", "td_fast", "td_slow", "td_peak", "steps")}
 
-    def load_state_dict(self, state: dict, device):
+    def load_state_dict(self, state: dict):
         for k, v in state.items():  # checkpoints load on the CPU
-            setattr(self, k, v.to(device) if torch.is_tensor(v) else v)
+            setattr(self, k, v.to(self.device) if torch.is_tensor(v) else v)
 
 
-# --- shared: evaluation ---
-def act_noiseless(actor, spec: EnvSpec, obs_np: np.ndarray, device) -> np.ndarray:
-    with torch.no_grad():
-        x = torch.from_numpy(obs_np).to(device).unsqueeze(1)  # [n, 1, obs_pad]
-        return actor(x).squeeze(1).cpu().numpy()
+# --- The co-evolution loop (the paper's Tables 1, 2 and 4) ---
+def main(args) -> None:
+    """Train (or evaluate, or resume) as the flags say."""
+    validate(args)
+    args.exp_name = args.exp_name or default_exp_name(args)
+    device = setup_torch(args)
+    env = make_env(args.env_id)
+    spec = EnvSpec(env)
+    args, ckpt = resume(args, spec)  # with --resume: the run's own flags and its checkpoint
+    eval_env = make_env(args.env_id, render_mode="rgb_array" if args.capture_video else None)
+    seed_everything(args, eval_env)
+    if args.eval_only:
+        return evaluate_saved(args, spec, eval_env, device)
+
+    learner = MATD3(spec, args, device)
+    if args.hsp:  # HSP: clustered prioritised replay, a new transition's priority its TD error (Table 2, steps 7-8)
+        hsp = prefixed_flags(args, "hsp_")  # --hsp-clusters, --hsp-phi, ...: the buffer's keyword arguments
+        rb = ClusteredReplayBuffer(args.buffer_size, spec, device, seed=args.seed, td_errors=learner.td_errors, **hsp)
+    else:
+        rb = ReplayBuffer(args.buffer_size, spec, device)
+    aep = AdaptiveExploration(spec.n, device=device, **prefixed_flags(args, "aep_")) if args.aep else None
+    ddu = DynamicDelay(device=device, **prefixed_flags(args, "ddu_")) if args.ddu else None
+    if args.load:
+        load_actors_into(learner, args, spec, device)
+    obs, _ = env.reset(seed=args.seed)
+    obs_np = spec.obs_array(obs)
+    mechanisms = {"aep": aep, "ddu": ddu}  # what a checkpoint saves besides the learner and the buffer
+    start_step, updates, ep_return = 0, 0, 0.0  # updates: critic updates so far, the paper's t
+    if ckpt:
+        start_step, updates, ep_return, obs_np = restore(ckpt, args, learner, rb, env, eval_env, mechanisms)
+
+    def loop_state():  # the loop's own variables, for checkpoints
+        return {"train_step": updates, "ep_return": ep_return, "obs": obs_np}
+
+    run = Run(args, spec, env, eval_env, device, learner, rb, mechanisms, ckpt, loop_state)
+    act_mask = spec.act_mask.to(device)  # no noise on padded action dims
+    noise_schedule = (args.exploration_noise, args.exploration_noise_final, args.exploration_noise_decay_steps)
+    interval = ddu.interval if ddu else args.policy_frequency  # I_t, the actors' delay
+    with run:
+        for global_step in run.steps(start_step):
+            # act: the policy plus Gaussian noise (Table 1, step 5); AEP: one std per agent instead of the schedule
+            sigma = aep.sigma.unsqueeze(1) if aep else linear_schedule(*noise_schedule, global_step)
+            with torch.no_grad():
+                act = learner.actor(torch.from_numpy(obs_np).to(device).unsqueeze(1)).squeeze(1)
+                act = (act + torch.randn_like(act) * sigma * act_mask).clamp_(-1.0, 1.0)
+            actions = act.cpu().numpy()
+
+            # step and store; a truncation (the 25-step limit) is not a termination: the target bootstraps
+            next_obs, rewards, terminations, _, infos = env.step(spec.env_actions(actions))
+            next_obs_np = spec.obs_array(next_obs)
+            rew = [rewards[agent] for agent in spec.agents]
+            rb.add(obs_np, actions, rew, next_obs_np, [terminations[agent] for agent in spec.agents])
+            ep_return += sum(rew)
+            obs_np = next_obs_np
+            if not env.agents:
+                run.log_episode(global_step, ep_return, episode_metrics(infos, spec.agents[0]))
+                obs, _ = env.reset()
+                obs_np, ep_return = spec.obs_array(obs), 0.0
+
+            # learn: one critic update per env step, on a batch that HSP samples by priority with IS weights
+            if rb.size > args.learning_starts:
+                run.learning(global_step)
+                batch, weights, slots = rb.sample(args.batch_size)
+                qf_loss, td_abs = learner.update_critic(batch, weights)
+                updates += 1
+                # one TD error, three readers (section 6): delta_i (AEP), each row's |delta| (HSP), TD_t (DDU)
+                delta = td_abs.mean(1)  # [n]
+                if aep:
+                    aep.update(delta)
+                rb.update_priorities(slots, td_abs.mean(0))  # uniform replay: nothing to update
+                if ddu:
+                    interval = ddu.update(delta.mean())
+                actor_loss = learner.update_actor(batch) if updates % interval == 0 else None  # "t mod I_t = 0"
+                if updates % 100 == 0:  # the only host syncs of the update path
+                    log_update(run.writer, global_step, qf_loss, td_abs, actor_loss, sigma, aep, rb, weights, ddu)
+
+            # evaluate: every eval_every env steps and after the last one (section 5)
+            if (global_step + 1) % args.eval_every == 0 or global_step + 1 == args.total_timesteps:
+                run.evaluate(global_step + 1)
+
+
+def log_update(writer, step, qf_loss, td_abs, actor_loss, sigma, aep, rb, weights, ddu):
+    """TensorBoard, every 100 training steps: the losses and the TD error, over agents and per agent; the noise;
+    each mechanism's state (aep/, hsp/, ddu/)."""
+    n = td_abs.shape[0]
+    scalars = {"losses/qf1_loss": qf_loss[:n].mean(), "losses/qf2_loss": qf_loss[n:].mean()}
+    scalars |= {"losses/td_error": td_abs.mean(), "charts/exploration_noise": aep.sigma.mean() if aep else sigma}
+    for i in range(n):
+        scalars |= {f"losses/qf1_loss_agent{i}": qf_loss[i], f"losses/qf2_loss_agent{i}": qf_loss[n + i]}
+        scalars[f"losses/td_error_agent{i}"] = td_abs[i].mean()
+    if actor_loss is not None:
+        scalars["losses/actor_loss"] = actor_loss.mean()
+        scalars |= {f"losses/actor_loss_agent{i}": actor_loss[i] for i in range(n)}
+    if aep:
+        scalars |= {f"aep/noise_std_agent{i}": aep.sigma[i] for i in range(n)}
+        scalars |= {f"aep/threshold_agent{i}": aep.threshold[i] for i in range(n)}
+    scalars |= rb.scalars(weights)  # hsp/ (uniform replay: none)
+    if ddu:
+        scalars |= {"ddu/actor_interval": ddu.interval, "ddu/td_ewma": ddu.td_fast}
+    for tag, value in scalars.items():
+        writer.add_scalar(tag, float(value), step)
+
+
+# ===== INFRASTRUCTURE =====
+# Everything below is plumbing a reader may skip: flag validation, env padding, evaluation files,
+# checkpoints and resume, signal handling.
+
+# --- Validation: a one-line error naming the flag, never a traceback ---
+EVAL_SEED_OFFSET = 100_000  # the evaluation env's seed is --seed + this: its own stream
+POSITIVE = (lambda v: v > 0, "must be positive")
+NON_NEGATIVE = (lambda v: v >= 0, "must be >= 0")
+# What every numeric flag the scripts share may be: name -> (test, what it must be). Each script
+# adds its own flags to the table (RULES); check_args reads the table, then the relations between flags.
+COMMON_RULES = {
+    "seed": (lambda v: 0 <= v <= 2**32 - 1 - EVAL_SEED_OFFSET, f"must be in [0, {2**32 - 1 - EVAL_SEED_OFFSET}]"),
+    "threads": (lambda v: 1 <= v <= 1024, "must be in [1, 1024]"),
+    "gamma": (lambda v: 0 <= v <= 1, "must be in [0, 1]"),
+    "tau": (lambda v: 0 < v <= 1, "must be in (0, 1]"),
+    **dict.fromkeys(["total_timesteps", "buffer_size", "batch_size", "actor_lr", "critic_lr"], POSITIVE),
+    **dict.fromkeys(["max_grad_norm", "policy_frequency", "eval_every", "eval_episodes"], POSITIVE),
+    **dict.fromkeys(["checkpoint_every", "learning_starts", "exploration_noise_decay_steps"], NON_NEGATIVE),
+    **dict.fromkeys(["exploration_noise", "exploration_noise_final"], NON_NEGATIVE),
+}
+
+
+def fail(flag: str, why: str):
+    sys.exit(f"error: --{flag.replace('_', '-')} {why}")
+
+
+def check_args(args, rules: dict) -> None:
+    """Every float flag finite, every numeric flag passing its entry of `rules`; then the relations between
+    flags and the files that flags name."""
+    for name, value in vars(args).items():
+        if isinstance(value, float) and not math.isfinite(value):
+            fail(name, f"must be a finite number, got {value}")
+        if name in rules and not rules[name][0](value):
+            fail(name, f"{rules[name][1]}, got {value}")
+    if args.batch_size > args.buffer_size:
+        fail("batch_size", f"({args.batch_size}) must not exceed --buffer-size ({args.buffer_size})")
+    if args.exp_name and (args.exp_name in (".", "..") or any(c in args.exp_name for c in "/\\" + os.sep)):
+        fail("exp_name", f"must be a plain name (no path separator, not '..'), got {args.exp_name!r}")
+    if args.env_id not in KNOWN_ENV_IDS:
+        fail("env_id", f"'{args.env_id}' is unknown; known ids: {', '.join(KNOWN_ENV_IDS)}")
+    if args.eval_only and not args.load:
+        fail("eval_only", "needs --load PATH")
+    if args.load and not os.path.isfile(args.load):
+        fail("load", f"'{args.load}' is not a file")
+    if args.resume and not os.path.isfile(args.resume):
+        fail("resume", f"'{args.resume}' is not a file")
+
+
+def check_learning_starts(args) -> None:
+    """After the flags of each script (theirs name the problem first): a buffer that can never start learning."""
+    if args.learning_starts >= args.buffer_size:
+        fail(
+            "buffer_size",
+            f"({args.buffer_size}) must exceed --learning-starts ({args.learning_starts}), or training never starts",
+        )
+
+
+def parse_args(argv) -> "Args":
+    """tyro's command line, with a one-line error for a value that is not a number, and integer-valued
+    scientific notation accepted for the integer flags (`--total-timesteps 1e5`)."""
+    kinds = {}
+    for f in dataclasses.fields(Args):
+        if f.type in (int, float, "int", "float"):
+            for flag in (f"--{f.name.replace('_', '-')}", f"--{f.name}"):
+                kinds[flag] = "int" if f.type in (int, "int") else "float"
+    out, previous = [], None
+    for token in argv:
+        flag, eq, value = token.partition("=")
+        flag, value = (flag, value) if eq else (previous, token)
+        if flag in kinds and not (not eq and token.startswith("--")):
+            try:
+                number = float(value)
+            except ValueError:
+                fail(flag[2:], f"needs {'an integer' if kinds[flag] == 'int' else 'a number'}, got {value!r}")
+            if kinds[flag] == "int" and not re.fullmatch(r"-?[0-9]+", value):
+                if not (math.isfinite(number) and number.is_integer()):
+                    fail(flag[2:], f"needs an integer, got {value!r}")
+                value = str(int(number))  # 1e5 -> 100000
+            token = f"{flag}={value}" if eq else value
+        out.append(token)
+        previous = token if not eq else None
+    return tyro.cli(Args, args=out)
+
+
+TD3_RULES = {"policy_noise": NON_NEGATIVE, "noise_clip": NON_NEGATIVE}
+AEP_RULES = {
+    "aep_window": (lambda v: 2 <= v <= 1_000_000, "must be in [2, 1000000]"),
+    "aep_m": NON_NEGATIVE,
+    "aep_eta_up": (lambda v: v >= 1, "must be >= 1"),
+    "aep_eta_down": (lambda v: 0 < v <= 1, "must be in (0, 1]"),
+    "aep_sigma_max": POSITIVE,
+    "aep_sigma_min": POSITIVE,
+}
+
+
+def check_aep_args(args) -> None:
+    """The relation between the AEP flags of docs/reading.md section 7 (each flag's own range: AEP_RULES)."""
+    if args.aep_sigma_min > args.aep_sigma_max:
+        fail("aep_sigma_min", f"({args.aep_sigma_min}) must not exceed --aep-sigma-max ({args.aep_sigma_max})")
+
+
+MECHANISM_RULES = {  # the HSP and DDU flags of docs/reading.md sections 8-9
+    "hsp_clusters": POSITIVE,
+    "hsp_kmeans_iters": POSITIVE,
+    "hsp_fit_samples": POSITIVE,
+    "hsp_refit_every": POSITIVE,
+    "hsp_phi": (lambda v: 0 <= v <= 1, "must be in [0, 1]"),
+    "hsp_size_exponent": (lambda v: 0 <= v <= 1, "must be in [0, 1]"),
+    "hsp_min_cluster_frac": (lambda v: 0 <= v < 0.5, "must be in [0, 0.5)"),
+    "ddu_alpha": (lambda v: 0 < v < 1, "must be in (0, 1)"),
+    "ddu_period": POSITIVE,
+    "ddu_band": NON_NEGATIVE,
+    "ddu_low": NON_NEGATIVE,
+}
+RULES = {**COMMON_RULES, **TD3_RULES, **AEP_RULES, **MECHANISM_RULES}  # every numeric flag's allowed values
+
+
+def check_mechanism_args(args) -> None:
+    """The relations between the mechanism flags (each flag's own range: AEP_RULES, MECHANISM_RULES)."""
+    check_aep_args(args)
+    if args.hsp_clusters > args.buffer_size:
+        fail("hsp_clusters", f"({args.hsp_clusters}) must not exceed --buffer-size ({args.buffer_size})")
+    for name in ("hsp_size_exponent", "hsp_min_cluster_frac"):
+        if not args.hsp and getattr(args, name) != 0:
+            fail(name, "changes HSP's sampling, so it does nothing with --no-hsp")
+
+
+def prefixed_flags(args, prefix: str) -> dict:
+    """The flags whose names start with `prefix`, without it: `--aep-window` -> window (a mechanism's arguments)."""
+    return {name[len(prefix) :]: value for name, value in vars(args).items() if name.startswith(prefix)}
+
+
+def validate(args) -> None:
+    """Every check of the flags, in order; a one-line error naming the flag on the first bad one."""
+    check_args(args, RULES)
+    check_mechanism_args(args)
+    check_learning_starts(args)
+
+
+def default_exp_name(args) -> str:
+    """matd3_ahd with all three mechanisms, else matd3_ plus the ones that are on (matd3_none: none); the HSP
+    remedies add _beta<x> and _minfrac<x> (docs/reading.md section 10)."""
+    on = [name for name in ("aep", "hsp", "ddu") if getattr(args, name)]
+    name = "matd3_ahd" if len(on) == 3 else "matd3_" + ("_".join(on) or "none")
+    if args.hsp and args.hsp_size_exponent:
+        name += f"_beta{args.hsp_size_exponent:g}"
+    if args.hsp and args.hsp_min_cluster_frac:
+        name += f"_minfrac{args.hsp_min_cluster_frac:g}"
+    return name
+
+
+# --- Envs and the padded layout of the batched networks (docs/reading.md section 1) ---
+# mpe2 tasks with continuous actions; the paper's two are the default ones.
+MPE2_ENV_IDS = tuple(
+    "simple_speaker_listener_v4 simple_spread_v3 simple_v3 simple_reference_v3 simple_adversary_v3 simple_crypto_v3 "
+    "simple_push_v3 simple_tag_v3 simple_world_comm_v3".split()
+)
+MAX_CYCLES = 25
+# Extra env ids live in their own module next to the script, imported only when asked for:
+# env id -> (module, its parallel_env's arguments). The robot tasks keep their own 200-step limit.
+EXTRA_ENVS = {
+    "simple_spread_multigoal": ("simple_spread_multigoal", {"max_cycles": MAX_CYCLES}),
+    "multi_robot_nav": ("multi_robot_nav", {"map_name": "empty"}),
+    "multi_robot_nav_obstacles": ("multi_robot_nav", {"map_name": "obstacles"}),
+}
+KNOWN_ENV_IDS = MPE2_ENV_IDS + tuple(EXTRA_ENVS)
+
+
+def make_env(env_id: str, render_mode=None):
+    """A PettingZoo parallel env with continuous actions (mpe2: the 25-step limit, docs/reading.md section 1)."""
+    if env_id in EXTRA_ENVS:
+        name, kwargs = EXTRA_ENVS[env_id]
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError:
+            sys.exit(f"error: --env-id {env_id} needs {name}.py next to this script")
+        return module.parallel_env(continuous_actions=True, render_mode=render_mode, **kwargs)
+    module = importlib.import_module(f"mpe2.{env_id}")
+    return module.parallel_env(continuous_actions=True, max_cycles=MAX_CYCLES, render_mode=render_mode)
+
+
+def episode_metrics(infos: dict, agent: str) -> dict:
+    """The env's own end-of-episode numbers, `infos[agent]["episode_metrics"]` (captures, success_rate, ...)."""
+    return infos.get(agent, {}).get("episode_metrics", {})
+
+
+class EnvSpec:
+    """Agent names, per-agent dims and the padded layout that the batched networks use."""
+
+    def __init__(self, env):
+        self.agents = list(env.possible_agents)
+        self.n = len(self.agents)
+        self.obs_dims = [int(np.prod(env.observation_space(a).shape)) for a in self.agents]
+        self.act_dims = [int(np.prod(env.action_space(a).shape)) for a in self.agents]
+        self.obs_pad, self.act_pad = max(self.obs_dims), max(self.act_dims)
+        self.act_low = [env.action_space(a).low.astype(np.float32) for a in self.agents]
+        self.act_high = [env.action_space(a).high.astype(np.float32) for a in self.agents]
+        # Positions of the true (unpadded) dims inside the flattened padded [n * pad] layout.
+        self.obs_idx = torch.tensor([i * self.obs_pad + k for i, d in enumerate(self.obs_dims) for k in range(d)])
+        self.act_idx = torch.tensor([i * self.act_pad + k for i, d in enumerate(self.act_dims) for k in range(d)])
+        self.act_mask = (torch.arange(self.act_pad) < torch.tensor(self.act_dims)[:, None]).float()  # 1: a true dim
+        self.homogeneous = len(set(self.obs_dims)) == 1 and len(set(self.act_dims)) == 1
+        self.critic_in = sum(self.obs_dims) + sum(self.act_dims)
+
+    def obs_array(self, obs: dict) -> np.ndarray:
+        """Observations dict -> zero-padded float32 array [n, obs_pad]."""
+        out = np.zeros((self.n, self.obs_pad), dtype=np.float32)
+        for i, a in enumerate(self.agents):
+            out[i, : self.obs_dims[i]] = obs[a]
+        return out
+
+    def env_actions(self, actions: np.ndarray) -> dict:
+        """[-1, 1] actions [n, act_pad] -> env actions `low + (a + 1) / 2 * (high - low)` (reading.md section 1)."""
+        return {
+            a: self.act_low[i] + (actions[i, : self.act_dims[i]] + 1.0) * 0.5 * (self.act_high[i] - self.act_low[i])
+            for i, a in enumerate(self.agents)
+        }
+
+
+def setup_torch(args):
+    """Torch's CPU threads and the device to train on (the CPU unless --cuda finds a GPU)."""
+    torch.set_num_threads(args.threads)
+    if args.cuda and not torch.cuda.is_available():
+        print("notice: --cuda asked for but no GPU is available; running on the CPU")
+    return torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+
+
+def seed_everything(args, eval_env):
+    """Python's, numpy's and torch's RNG from --seed; the evaluation env from --seed + EVAL_SEED_OFFSET, its own
+    stream (docs/reading.md section 5). The training env is seeded by its first reset."""
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    eval_env.reset(seed=args.seed + EVAL_SEED_OFFSET)
+
+
+def free_memory(device):
+    """Bytes available for new allocations on `device` (None where it cannot be told)."""
+    if device.type == "cuda":
+        return torch.cuda.mem_get_info(device)[0]
+    try:
+        with open("/proc/meminfo") as f:
+            return next(int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:"))
+    except (OSError, StopIteration, ValueError):
+        return None
+
+
+def check_buffer_memory(capacity: int, device_bytes_per_slot: int, host_bytes_per_slot: int, device):
+    """A one-line error naming --buffer-size when the replay buffer would not fit in memory."""
+    cpu, device = torch.device("cpu"), torch.device(device)
+    needs = [(capacity * device_bytes_per_slot, device), (capacity * host_bytes_per_slot, cpu)]
+    if device.type == "cpu":
+        needs = [(capacity * (device_bytes_per_slot + host_bytes_per_slot), cpu)]
+    for nbytes, on in needs:
+        free = free_memory(on)
+        if free is not None and nbytes > free:
+            sys.exit(
+                f"error: --buffer-size {capacity} needs {nbytes / 2**30:.1f} GiB for the replay buffer on the "
+                f"{on.type}, but {free / 2**30:.1f} GiB are free"
+            )
+
+
+class NonFiniteLoss(Exception):
+    """A NaN or inf loss, caught before its optimiser step: the networks stay finite."""
+
+
+def check_finite(name: str, value: torch.Tensor):
+    if not bool(torch.isfinite(value).all()):
+        raise NonFiniteLoss(f"{name} {value.tolist()}")
+
+
+# --- Evaluation and its files (docs/reading.md sections 4-5) ---
+def paper_return(env_id: str, team_return: float, n_agents: int, steps: int = MAX_CYCLES):
+    """The paper's (old OpenAI MPE) return scale, docs/reading.md section 4; None where it is not defined."""
+    if env_id == "simple_spread_v3":
+        return 2.0 * team_return - n_agents * steps  # mpe2 reward = 0.5 global + 0.5 local; -1 self-collision
+    if env_id == "simple_speaker_listener_v4":
+        return team_return
+    return None
 
 
 def evaluate(actor, spec: EnvSpec, env, env_id: str, episodes: int, device, frames=None, record=0) -> dict:
-    """Mean returns of `episodes` noiseless episodes: team, per agent and paper scale (SPEC section 3).
-
-    With a `frames` list, the first `record` episodes are rendered into it (env made with rgb_array).
-    """
+    """Mean returns of `episodes` noiseless episodes: team, per agent and paper scale (docs/reading.md section 5);
+    with a `frames` list, the first `record` episodes are rendered into it (env made with rgb_array)."""
     team, per_agent, metrics = [], [], []
     for episode in range(episodes):
         obs, _ = env.reset()
@@ -874,7 +1112,9 @@ def evaluate(actor, spec: EnvSpec, env, env_id: str, episodes: int, device, fram
         while env.agents:
             if recording:
                 frames.append(env.render())
-            obs, rew, _, _, infos = env.step(spec.env_actions(act_noiseless(actor, spec, spec.obs_array(obs), device)))
+            with torch.no_grad():
+                actions = actor(torch.from_numpy(spec.obs_array(obs)).to(device).unsqueeze(1)).squeeze(1)
+            obs, rew, _, _, infos = env.step(spec.env_actions(actions.cpu().numpy()))
             ret += [rew[a] for a in spec.agents]
             steps += 1
         team.append(ret.sum())
@@ -891,6 +1131,16 @@ def evaluate(actor, spec: EnvSpec, env, env_id: str, episodes: int, device, fram
     return result
 
 
+def evaluate_saved(args, spec: EnvSpec, eval_env, device):
+    """--eval-only: the actors of --load, --eval-episodes episodes, printed (and a GIF of all with --capture-video)."""
+    actor = load_actor(args.load, spec, args.env_id, device)
+    frames = [] if args.capture_video else None
+    result = evaluate(actor, spec, eval_env, args.env_id, args.eval_episodes, device, frames, args.eval_episodes)
+    print(f"{args.eval_episodes} episodes of {args.load}: " + ", ".join(f"{k}={v:.3f}" for k, v in result.items()))
+    if frames:
+        write_gif(os.path.join(os.path.dirname(os.path.abspath(args.load)), "videos", "eval.gif"), frames)
+
+
 def write_gif(path: str, frames):
     from PIL import Image  # pillow comes with tensorboard
 
@@ -901,10 +1151,8 @@ def write_gif(path: str, frames):
 
 
 class EvalLog:
-    """`runs/<run_name>/eval.csv`, one row per evaluation (SPEC section 3); flushed every row.
-
-    `keep_until`: on resume, rows written after the checkpoint's step are dropped first.
-    """
+    """`runs/<run_name>/eval.csv`, one row per evaluation, flushed (docs/reading.md section 5); `keep_until`: on
+    resume, rows written after the checkpoint's step are dropped first."""
 
     def __init__(self, path: str, keep_until: int = None):
         self.path, self.file, self.writer = path, None, None
@@ -934,37 +1182,32 @@ class EvalLog:
             f.writelines(kept)
         os.replace(self.path + ".tmp", self.path)
 
-    def rows_at(self, step: int) -> list:
-        """The rows already written for `step` (after a resume: the checkpoint's own evaluation), as dicts."""
-        if not os.path.exists(self.path):
-            return []
-        with open(self.path, newline="") as f:
-            return [r for r in csv.DictReader(f) if r["global_step"] == str(step)]
-
     def write(self, global_step: int, result: dict):
         if self.writer is None:
             self.file = open(self.path, "a+", newline="")
             self.file.seek(0)
             header = self.file.readline().rstrip("\r\n")
             fields = header.split(",") if header else ["global_step"] + list(result)  # a resumed file keeps its columns
-            self.writer = csv.DictWriter(self.file, fieldnames=fields, lineterminator=self.newline, restval="",
-                                         extrasaction="ignore")
+            self.writer = csv.DictWriter(
+                self.file, fieldnames=fields, lineterminator=self.newline, restval="", extrasaction="ignore"
+            )
             if not header:
                 self.writer.writeheader()
         self.writer.writerow({"global_step": global_step, **result})
         self.file.flush()
 
+    def relog(self, writer, step: int):
+        """The eval/ scalars of `step` from the file, into TensorBoard again (after purge_step dropped them)."""
+        if os.path.exists(self.path):
+            with open(self.path, newline="") as f:
+                for row in csv.DictReader(f):
+                    for key, value in row.items():
+                        if row["global_step"] == str(step) and key != "global_step" and value != "":
+                            writer.add_scalar(f"eval/{key}", float(value), step)
+
     def close(self):
         if self.file is not None:
             self.file.close()
-
-
-def relog_evaluation(writer, eval_log: EvalLog, step: int):
-    """The eval/ scalars of `step` from eval.csv, into TensorBoard again (after purge_step dropped them)."""
-    for row in eval_log.rows_at(step):
-        for key, value in row.items():
-            if key != "global_step" and value != "":
-                writer.add_scalar(f"eval/{key}", float(value), step)
 
 
 def parse_eval_row(line: str, width: int):
@@ -973,19 +1216,152 @@ def parse_eval_row(line: str, width: int):
     if not line.endswith("\n") or len(fields) != width or not fields[0].isdigit():
         return None
     try:
-        return [int(fields[0])] + [float(x) for x in fields[1:] if x != ""]
+        return [int(fields[0])] + [float(v) for v in fields[1:] if v != ""]
     except ValueError:
         return None
 
 
+# --- The run: its folder, TensorBoard, eval.csv, timing, checkpoints and errors ---
+class Run:
+    """A run's folder, TensorBoard, eval.csv, timing, checkpoints (with main's `loop_state()`) and Ctrl-C.
+
+    `steps` yields the env steps, and after each writes the periodic checkpoint and stops if asked (Ctrl-C,
+    SIGTERM); `with run:` turns a non-finite loss, a failed write or a second Ctrl-C into a one-line message,
+    then saves the model (--save-model) and closes every file and env.
+    """
+
+    def __init__(self, args, spec: EnvSpec, env, eval_env, device, learner, rb, mechanisms: dict, ckpt, loop_state):
+        self.args, self.spec, self.env, self.eval_env, self.device = args, spec, env, eval_env, device
+        self.learner, self.actor, self.rb, self.mechanisms = learner, learner.actor, rb, mechanisms
+        self.loop_state = loop_state
+        if ckpt:
+            self.dir = os.path.dirname(os.path.abspath(args.resume))
+        else:  # never an existing folder: two runs never mix their files
+            self.dir = new_run_dir(f"runs/{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}")
+        self.writer = SummaryWriter(self.dir, purge_step=ckpt["global_step"] if ckpt else None)
+        if not ckpt:
+            table = "\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])
+            self.writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
+        self.eval_log = EvalLog(f"{self.dir}/eval.csv", keep_until=ckpt["global_step"] if ckpt else None)
+        if ckpt:  # purge_step dropped the checkpoint's own evaluation from TensorBoard: write it again
+            self.eval_log.relog(self.writer, ckpt["global_step"])
+        self.ckpt_path = f"{self.dir}/checkpoint.pt"
+        self.stop = StopFlag()
+        self.start_time = time.time() - (ckpt["elapsed"] if ckpt else 0.0)
+        self.learn_start = self.learn_start_step = None  # when and at which step this process started learning
+        self.timed_updates = 0  # training steps of this process, for its SPS while learning
+        self.step, self.stopped = 0, False
+
+    def steps(self, start: int):
+        """The env steps start, ..., total - 1; after each, the periodic checkpoint and a stop if asked."""
+        args = self.args
+        self.step = start
+        for step in range(start, args.total_timesteps):
+            self.step = step
+            yield step
+            if args.checkpoint_every and (step + 1) % args.checkpoint_every == 0:
+                self.write_checkpoint(step + 1)
+            if self.stop.requested:
+                path = self.write_checkpoint(step + 1)
+                self.stop.shutting_down()  # from here on a Ctrl-C cannot interrupt the way out
+                print(f"stopped at step {step + 1}; checkpoint: {path} (continue with --resume)")
+                self.stopped = True
+                return
+        if args.checkpoint_every and args.total_timesteps % args.checkpoint_every:
+            self.write_checkpoint(args.total_timesteps)  # the last step too, so --resume can extend the run
+        self.step = args.total_timesteps
+        elapsed = time.time() - self.start_time
+        learn_sps = self.timed_updates / (time.time() - self.learn_start) if self.learn_start else float("nan")
+        print(
+            f"done: {self.step} steps in {elapsed:.1f}s, SPS={self.step / elapsed:.1f}, "
+            f"SPS while learning={learn_sps:.1f}"
+        )
+
+    def learning(self, step: int):
+        """Called at every training step: the clock of the SPS while learning."""
+        if self.learn_start is None:
+            self.learn_start, self.learn_start_step = time.time(), step
+        self.timed_updates += 1
+
+    def log_episode(self, step: int, ep_return: float, metrics: dict):
+        self.writer.add_scalar("charts/episodic_return", ep_return, step)
+        for key, value in metrics.items():  # e.g. captures, success_rate
+            self.writer.add_scalar(f"charts/{key}", value, step)
+
+    def evaluate(self, step: int):
+        """The noiseless actors after `step` env steps: TensorBoard, eval.csv, a progress line, the last one's GIF."""
+        args, last = self.args, step == self.args.total_timesteps
+        frames = [] if args.capture_video and last else None
+        result = evaluate(self.actor, self.spec, self.eval_env, args.env_id, args.eval_episodes, self.device, frames, 1)
+        if frames:
+            write_gif(f"{self.dir}/videos/step{step}.gif", frames)
+        for k, v in result.items():
+            self.writer.add_scalar(f"eval/{k}", v, step)
+        self.eval_log.write(step, result)
+        sps = int(step / (time.time() - self.start_time))
+        self.writer.add_scalar("charts/SPS", sps, step)
+        rate = (step - self.learn_start_step) / (time.time() - self.learn_start) if self.learn_start else sps
+        eta = (args.total_timesteps - step) / max(rate, 1e-9)  # at the speed while learning
+        paper = f" paper_return={result['paper_return']:.2f}" if "paper_return" in result else ""
+        print(f"step={step} team_return={result['team_return']:.2f}{paper} SPS={sps} ETA={eta / 60:.1f}min", flush=True)
+
+    def write_checkpoint(self, next_step: int) -> str:
+        """Everything an exact --resume needs (the replay buffer's data only with --checkpoint-buffer)."""
+        state = model_record(self.actor, self.spec, self.args)
+        state |= {"learner": learner_state(self.learner), "buffer": self.rb.state_dict(self.args.checkpoint_buffer)}
+        state |= {"env": env_state(self.env), "eval_env": env_state(self.eval_env), "rng": rng_state()}
+        state |= {name: mechanism.state_dict() if mechanism else None for name, mechanism in self.mechanisms.items()}
+        state |= {"global_step": next_step, **self.loop_state(), "elapsed": time.time() - self.start_time}
+        save_checkpoint(self.ckpt_path, state)
+        return self.ckpt_path
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, kind, error, traceback):
+        message = None
+        try:
+            if isinstance(error, NonFiniteLoss):
+                message = (
+                    f"error: non-finite {error} at step {self.step}; training stopped. "
+                    f"Checkpoint of the last finite state: {self.write_checkpoint(self.step + 1)}"
+                )
+            elif isinstance(error, WriteError):
+                message = f"error: {error}"
+            elif isinstance(error, OSError):  # eval.csv, a GIF, ...: say what failed and where
+                message = f"error: writing into {self.dir} failed at step {self.step}: {error}"
+            elif isinstance(error, KeyboardInterrupt):
+                print(f"aborted at step {self.step}; logs flushed, no checkpoint")
+                self.stopped = True
+        finally:
+            self.close()
+        if message:
+            sys.exit(message)
+        if self.stopped:
+            sys.exit(EXIT_STOPPED)  # not finished: a sweep must not count it as done
+        return False
+
+    def close(self):
+        self.stop.shutting_down()
+        if self.args.save_model:
+            model_path = f"{self.dir}/{self.args.exp_name}.cleanrl_model"
+            try:
+                torch.save(model_record(self.actor, self.spec, self.args), model_path)
+                print(f"model saved to {model_path}")
+            except (OSError, RuntimeError) as e:
+                print(f"error: could not save the model to {model_path}: {e}", file=sys.stderr)
+        self.eval_log.close()
+        self.writer.close()
+        self.env.close()
+        self.eval_env.close()
+
+
+# --- Saved models, checkpoints and resume ---
 def model_record(actor, spec: EnvSpec, args) -> dict:
     """What evaluating the actors needs: their weights and the task they fit (checkpoints start with it too)."""
-    return {"script": os.path.basename(__file__), "env_id": args.env_id, "agents": spec.agents, "obs_dims": spec.obs_dims,
-            "act_dims": spec.act_dims, "actor": actor.state_dict(), "args": vars(args)}
-
-
-def save_model(path: str, actor, spec: EnvSpec, args):
-    torch.save(model_record(actor, spec, args), path)
+    record = {"script": os.path.basename(__file__), "env_id": args.env_id, "agents": spec.agents}
+    record |= {"obs_dims": spec.obs_dims, "act_dims": spec.act_dims}
+    return record | {"actor": actor.state_dict(), "args": vars(args)}
 
 
 def read_saved(path: str, flag: str) -> dict:
@@ -1002,8 +1378,10 @@ def check_task(data: dict, path: str, flag: str, spec: EnvSpec, env_id: str):
     if data["env_id"] != env_id:
         sys.exit(f"error: --{flag} {path} was written for --env-id {data['env_id']}, not {env_id}")
     if data["agents"] != spec.agents or data["obs_dims"] != spec.obs_dims or data["act_dims"] != spec.act_dims:
-        sys.exit(f"error: --{flag} {path}: its agents/shapes {data['agents']} {data['obs_dims']} {data['act_dims']} "
-                 f"do not match {env_id}'s {spec.agents} {spec.obs_dims} {spec.act_dims}")
+        sys.exit(
+            f"error: --{flag} {path}: its agents/shapes {data['agents']} {data['obs_dims']} {data['act_dims']} "
+            f"do not match {env_id}'s {spec.agents} {spec.obs_dims} {spec.act_dims}"
+        )
 
 
 def load_actor(path: str, spec: EnvSpec, env_id: str, device):
@@ -1015,16 +1393,171 @@ def load_actor(path: str, spec: EnvSpec, env_id: str, device):
     return actor
 
 
+def load_actors_into(learner, args, spec: EnvSpec, device):
+    """--load: start from saved actors (and target actors equal to them)."""
+    learner.actor.load_state_dict(load_actor(args.load, spec, args.env_id, device).state_dict())
+    learner.target_actor.load_state_dict(learner.actor.state_dict())
+
+
+RENDER_KEYS = ("screen", "game_font", "viewer", "renderOn")  # pygame objects: rebuilt, never saved
+
+
+def env_state(env) -> bytes:
+    """Everything an mpe2 env holds between steps (world, step count, its RNG, agent lists), pickled."""
+    raw = {k: v for k, v in env.unwrapped.__dict__.items() if k not in RENDER_KEYS}
+    return pickle.dumps((raw, list(env.agents)))
+
+
+def set_env_state(env, state: bytes):
+    raw, agents = pickle.loads(state)
+    env.unwrapped.__dict__.update(raw)
+    env.agents = agents
+
+
+def rng_state() -> dict:
+    cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None
+    return {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(), "cuda": cuda}
+
+
+def set_rng_state(state: dict):
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+    torch.set_rng_state(state["torch"])
+    if state["cuda"] is not None and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def learner_state(learner) -> dict:
+    """State dicts of every network and optimiser the learner holds."""
+    parts = {k: v for k, v in vars(learner).items() if isinstance(v, (nn.Module, torch.optim.Optimizer))}
+    return {k: v.state_dict() for k, v in parts.items()}
+
+
+def load_learner_state(learner, state: dict):
+    for k, v in state.items():
+        getattr(learner, k).load_state_dict(v)
+
+
+def save_checkpoint(path: str, state: dict):
+    """Atomic: a temp file renamed over `path` (Ctrl-C/SIGTERM wait for the rename); a failed write removes its
+    temp file, keeps the previous checkpoint and raises WriteError saying what failed."""
+    with signals_deferred():
+        try:
+            torch.save(state, path + ".tmp")
+            os.replace(path + ".tmp", path)
+        except (OSError, RuntimeError) as e:  # torch.save reports a full disk as RuntimeError
+            if os.path.exists(path + ".tmp"):
+                os.remove(path + ".tmp")
+            kept = " (the previous checkpoint is kept)" if os.path.exists(path) else ""
+            raise WriteError(
+                f"could not write the checkpoint {path}: {e} (disk full or folder not writable?){kept}"
+            ) from None
+
+
+def new_run_dir(base: str) -> str:
+    """A new run's folder, created exclusively: never one that exists (a clash gets `_2`, `_3`, ...)."""
+    os.makedirs(os.path.dirname(base) or ".", exist_ok=True)
+    path, k = base, 1
+    while True:
+        try:
+            os.makedirs(path)
+            return path
+        except FileExistsError:  # same task, name and seed started in the same second
+            k += 1
+            path = f"{base}_{k}"
+
+
+def read_checkpoint(path: str, spec: EnvSpec, env_id: str) -> dict:
+    """A checkpoint of this script and task, or a one-line error."""
+    data = read_saved(path, "resume")
+    script = os.path.basename(__file__)
+    if "learner" not in data:
+        sys.exit(f"error: --resume {path} is a saved model, not a checkpoint (use --load to evaluate it)")
+    if data["script"] != script:
+        sys.exit(f"error: --resume {path} was written by {data['script']}, not {script}")
+    check_task(data, path, "resume", spec, env_id)
+    return data
+
+
+# what --resume takes from the command line; every other flag comes from the checkpoint
+RESUME_OWN_FLAGS = ("resume", "threads", "cuda", "total_timesteps", "env_id")
+
+
+def given_flags(argv) -> list:
+    """The Args fields a command line names (`--no-x` names `x`), in order."""
+    fields, names = Args.__dataclass_fields__, []
+    for token in argv:
+        if token.startswith("--"):
+            name = token[2:].split("=")[0].replace("-", "_")
+            name = name[3:] if name.startswith("no_") and name[3:] in fields else name
+            if name in fields and name not in names:
+                names.append(name)
+    return names
+
+
+def resume(args, spec: EnvSpec):
+    """--resume: (the flags the run was started with, its checkpoint), else (args, None). --threads, --cuda and a
+    larger --total-timesteps may change: nothing in the schedule depends on the total (the noise decay has its
+    own length, HSP and DDU count training steps); other flags given are ignored, with a notice."""
+    if not args.resume:
+        return args, None
+    ckpt = read_checkpoint(args.resume, spec, args.env_id)
+    given = given_flags(sys.argv[1:])
+    own = {k: getattr(args, k) for k in ("resume", "threads", "cuda")}
+    if "total_timesteps" in given:
+        own["total_timesteps"] = args.total_timesteps
+    ignored = [f"--{k.replace('_', '-')}" for k in given if k not in RESUME_OWN_FLAGS]
+    args = Args(**{**ckpt["args"], **own})
+    if ignored:
+        print(f"notice: --resume takes the run's flags from its checkpoint; ignored: {' '.join(ignored)}")
+    if args.total_timesteps < ckpt["global_step"]:
+        sys.exit(
+            f"error: --total-timesteps {args.total_timesteps} is below the checkpoint's step {ckpt['global_step']}"
+        )
+    return args, ckpt
+
+
+def restore(ckpt: dict, args, learner, rb, env, eval_env, mechanisms: dict):
+    """Networks, optimisers, buffer, envs, RNGs and mechanisms as the checkpoint left them; returns the loop's
+    state (global step, training steps, the episode's return so far, its observation)."""
+    try:
+        load_learner_state(learner, ckpt["learner"])
+    except (RuntimeError, KeyError, ValueError) as e:
+        sys.exit(f"error: --resume {args.resume}: its networks do not fit this task ({type(e).__name__})")
+    rb.load_state_dict(ckpt["buffer"])
+    rb.draws = ckpt["train_step"]  # one batch per training step
+    set_env_state(env, ckpt["env"])
+    set_env_state(eval_env, ckpt["eval_env"])
+    set_rng_state(ckpt["rng"])
+    for name, mechanism in mechanisms.items():
+        if mechanism:
+            mechanism.load_state_dict(ckpt[name])
+    empty = "" if "storage" in ckpt["buffer"] else " with an empty replay buffer"
+    print(f"resuming {os.path.dirname(os.path.abspath(args.resume))} at step {ckpt['global_step']}{empty}")
+    return ckpt["global_step"], ckpt["train_step"], ckpt["ep_return"], ckpt["obs"]
+
+
+# --- Signals, exit statuses and stdout ---
+EXIT_STOPPED = 75  # exit status of a run stopped early (Ctrl-C, SIGTERM) after writing its checkpoint: not finished
+
+
+class WriteError(Exception):
+    """A file of the run could not be written (disk full, read-only folder, ...)."""
+
+
 class StopFlag:
     """Ctrl-C or SIGTERM asks the loop to stop after the current step (a second Ctrl-C aborts at once)."""
 
     def __init__(self):
-        self.requested = False
+        self.requested = self.aborted = False
         signal.signal(signal.SIGTERM, self.handler)
         signal.signal(signal.SIGINT, self.handler)
 
     def handler(self, signum, frame):
+        if self.aborted:  # already on its way out: a third Ctrl-C must not interrupt the shutdown
+            return
         if self.requested:
+            self.aborted = True
             raise KeyboardInterrupt
         self.requested = True
         print("stopping after this step (Ctrl-C again to abort without a checkpoint)", flush=True)
@@ -1033,6 +1566,27 @@ class StopFlag:
         """After the loop: further Ctrl-C/SIGTERM are ignored while logs and the model are written."""
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
         signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+@contextlib.contextmanager
+def signals_deferred():
+    """SIGINT/SIGTERM that arrive inside the block are handled after it, by the handlers that were in place."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    pending, handlers = [], {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    for s in handlers:
+        signal.signal(s, lambda signum, frame: pending.append(signum))
+    try:
+        yield
+    finally:
+        for s, handler in handlers.items():
+            signal.signal(s, handler)
+        for signum in pending:
+            if callable(handlers[signum]):
+                handlers[signum](signum, None)  # e.g. StopFlag: a second Ctrl-C aborts now, after the rename
+            elif handlers[signum] == signal.SIG_DFL:
+                os.kill(os.getpid(), signum)
 
 
 class PipeSafeStdout:
@@ -1061,509 +1615,6 @@ class PipeSafeStdout:
 
     def __getattr__(self, name):
         return getattr(self.stream, name)
-# --- end shared ---
-
-
-# --- shared: checkpoints ---
-RENDER_KEYS = ("screen", "game_font", "viewer", "renderOn")  # pygame objects: rebuilt, never saved
-
-
-def env_state(env) -> bytes:
-    """Everything an mpe2 env holds between steps (world, step count, its RNG, agent lists), pickled."""
-    raw = {k: v for k, v in env.unwrapped.__dict__.items() if k not in RENDER_KEYS}
-    return pickle.dumps((raw, list(env.agents)))
-
-
-def set_env_state(env, state: bytes):
-    raw, agents = pickle.loads(state)
-    env.unwrapped.__dict__.update(raw)
-    env.agents = agents
-
-
-def rng_state() -> dict:
-    return {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
-            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None}
-
-
-def set_rng_state(state: dict):
-    random.setstate(state["python"])
-    np.random.set_state(state["numpy"])
-    torch.set_rng_state(state["torch"])
-    if state["cuda"] is not None and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def learner_state(learner) -> dict:
-    """State dicts of every network and optimiser the learner holds."""
-    parts = {k: v for k, v in vars(learner).items() if isinstance(v, (nn.Module, torch.optim.Optimizer))}
-    return {k: v.state_dict() for k, v in parts.items()}
-
-
-def load_learner_state(learner, state: dict):
-    for k, v in state.items():
-        getattr(learner, k).load_state_dict(v)
-
-
-EXIT_STOPPED = 75  # exit status of a run stopped early (Ctrl-C, SIGTERM) after writing its checkpoint: not finished
-
-
-class WriteError(Exception):
-    """A file of the run could not be written (disk full, read-only folder, ...)."""
-
-
-def save_checkpoint(path: str, state: dict):
-    """Atomic: a temp file next to `path`, renamed over it, so a crash never leaves half a checkpoint.
-
-    Ctrl-C/SIGTERM wait until the rename is done; a failed write removes its temp file, keeps the
-    previous checkpoint and raises WriteError saying what failed.
-    """
-    with signals_deferred():
-        try:
-            torch.save(state, path + ".tmp")
-            os.replace(path + ".tmp", path)
-        except (OSError, RuntimeError) as e:  # torch.save reports a full disk as RuntimeError
-            if os.path.exists(path + ".tmp"):
-                os.remove(path + ".tmp")
-            kept = " (the previous checkpoint is kept)" if os.path.exists(path) else ""
-            raise WriteError(f"could not write the checkpoint {path}: {e} (disk full or folder not writable?){kept}") from None
-
-
-@contextlib.contextmanager
-def signals_deferred():
-    """SIGINT/SIGTERM that arrive inside the block are handled after it, by the handlers that were in place."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    pending, handlers = [], {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    for s in handlers:
-        signal.signal(s, lambda signum, frame: pending.append(signum))
-    try:
-        yield
-    finally:
-        for s, handler in handlers.items():
-            signal.signal(s, handler)
-        for signum in pending:
-            if callable(handlers[signum]):
-                handlers[signum](signum, None)  # e.g. StopFlag: a second Ctrl-C aborts now, after the rename
-            elif handlers[signum] == signal.SIG_DFL:
-                os.kill(os.getpid(), signum)
-
-
-def new_run_dir(base: str) -> str:
-    """A new run's folder, created exclusively: never one that exists (a clash gets `_2`, `_3`, ...)."""
-    os.makedirs(os.path.dirname(base) or ".", exist_ok=True)
-    path, k = base, 1
-    while True:
-        try:
-            os.makedirs(path)
-            return path
-        except FileExistsError:  # same task, name and seed started in the same second
-            k += 1
-            path = f"{base}_{k}"
-
-
-def given_flags(argv) -> list:
-    """The Args fields a command line names (`--no-x` names `x`), in order."""
-    fields, names = Args.__dataclass_fields__, []
-    for token in argv:
-        if token.startswith("--"):
-            name = token[2:].split("=")[0].replace("-", "_")
-            name = name[3:] if name.startswith("no_") and name[3:] in fields else name
-            if name in fields and name not in names:
-                names.append(name)
-    return names
-
-
-RESUME_OWN_FLAGS = ("resume", "threads", "cuda", "total_timesteps", "env_id")  # what --resume takes from the command line
-
-
-def resume_args(args, saved: dict, argv):
-    """The checkpoint's flags plus --threads, --cuda and, if given, --total-timesteps from the command line.
-
-    A larger --total-timesteps extends a run past the budget it was started with: nothing in the
-    schedule depends on the total (the noise decay has its own length, HSP and DDU count training
-    steps). Returns (args, the other flags given, which --resume ignores).
-    """
-    given = given_flags(argv)
-    own = {k: getattr(args, k) for k in ("resume", "threads", "cuda")}
-    if "total_timesteps" in given:
-        own["total_timesteps"] = args.total_timesteps
-    ignored = [f"--{k.replace('_', '-')}" for k in given if k not in RESUME_OWN_FLAGS]
-    return Args(**{**saved, **own}), ignored
-
-
-def read_checkpoint(path: str, spec: EnvSpec, env_id: str) -> dict:
-    """A checkpoint of this script and task, or a one-line error."""
-    data = read_saved(path, "resume")
-    script = os.path.basename(__file__)
-    if "learner" not in data:
-        sys.exit(f"error: --resume {path} is a saved model, not a checkpoint (use --load to evaluate it)")
-    if data["script"] != script:
-        sys.exit(f"error: --resume {path} was written by {data['script']}, not {script}")
-    check_task(data, path, "resume", spec, env_id)
-    return data
-# --- end shared ---
-
-
-# --- shared: matd3 learner ---
-TD3_RULES = {"policy_noise": (non_negative, "must be >= 0"), "noise_clip": (non_negative, "must be >= 0")}
-
-
-def td3_target(rew, done, next_q1, next_q2, gamma: float):
-    """Clipped double-Q target `y_i = r_i + gamma (1 - d) min(Q1'_i, Q2'_i)` (SPEC section 2)."""
-    return rew + gamma * (1.0 - done) * torch.min(next_q1, next_q2)
-
-
-def smoothed_target_actions(target_actions, policy_noise: float, noise_clip: float):
-    """Target policy smoothing: `clip(mu'(o') + clip(N(0, policy_noise), -c, c), -1, 1)` (SPEC section 2)."""
-    noise = (torch.randn_like(target_actions) * policy_noise).clamp_(-noise_clip, noise_clip)
-    return (target_actions + noise).clamp_(-1.0, 1.0)
-
-
-class MATD3:
-    """All agents' actors and twin centralised critics, batched over agents (SPEC section 2)."""
-
-    def __init__(self, spec: EnvSpec, args, device):
-        n = spec.n
-        self.spec, self.n, self.args, self.device = spec, n, args, device
-        self.actor = BatchedMLP(n, spec.obs_dims, spec.act_dims, tanh_out=True).to(device)
-        # Twin critics, each one network of n members; every critic sees all obs and actions.
-        self.qf1 = BatchedMLP(n, [spec.critic_in] * n, [1] * n).to(device)
-        self.qf2 = BatchedMLP(n, [spec.critic_in] * n, [1] * n).to(device)
-        self.target_actor = BatchedMLP(n, spec.obs_dims, spec.act_dims, tanh_out=True).to(device)
-        self.target_qf1 = BatchedMLP(n, [spec.critic_in] * n, [1] * n).to(device)
-        self.target_qf2 = BatchedMLP(n, [spec.critic_in] * n, [1] * n).to(device)
-        for target, net in ((self.target_actor, self.actor), (self.target_qf1, self.qf1), (self.target_qf2, self.qf2)):
-            target.load_state_dict(net.state_dict())
-        self.actor_params = list(self.actor.parameters())
-        self.qf_params = list(self.qf1.parameters()) + list(self.qf2.parameters())
-        self.actor_optimizer = make_adam(self.actor_params, args.actor_lr)
-        self.qf_optimizer = make_adam(self.qf_params, args.critic_lr)
-        self.obs_idx, self.act_idx = spec.obs_idx.to(device), spec.act_idx.to(device)
-        # Row of the critic input that holds agent i's k-th action dim (padded dims: row 0, masked out).
-        act_start = sum(spec.obs_dims) + np.cumsum([0] + spec.act_dims[:-1])
-        rows = [[act_start[i] + k if k < d else 0 for k in range(spec.act_pad)] for i, d in enumerate(spec.act_dims)]
-        self.own_rows = torch.tensor(rows, device=device)
-        self.own_mask = (torch.arange(spec.act_pad, device=device) < torch.tensor(spec.act_dims, device=device)[:, None]).float()[..., None]
-        self.members = torch.arange(n, device=device)[:, None]
-
-    def joint(self, obs, act):
-        """Padded obs [..., n, obs_pad] and actions [..., n, act_pad] -> critic input [..., critic_in]."""
-        obs, act = obs.flatten(-2), act.flatten(-2)
-        if not self.spec.homogeneous:
-            obs, act = obs.index_select(-1, self.obs_idx), act.index_select(-1, self.act_idx)
-        return torch.cat([obs, act], dim=-1)
-
-    @torch.no_grad()
-    def td_target(self, batch):
-        """y [n, B] from the target actors (smoothed) and the twin target critics."""
-        n, args = self.n, self.args
-        next_act = self.target_actor(batch["next_obs"].transpose(0, 1))  # [n, B, act_pad]
-        next_act = smoothed_target_actions(next_act, args.policy_noise, args.noise_clip)
-        next_in = self.joint(batch["next_obs"], next_act.transpose(0, 1)).expand(n, -1, -1)
-        next_q1, next_q2 = self.target_qf1(next_in).squeeze(-1), self.target_qf2(next_in).squeeze(-1)  # [n, B]
-        return td3_target(batch["rew"].T, batch["done"].T, next_q1, next_q2, args.gamma)
-
-    @torch.no_grad()
-    def td_errors(self, batch):
-        """|y_i - Q1_i| [n, B] under the current networks, without a gradient step."""
-        q1 = self.qf1(self.joint(batch["obs"], batch["act"]).expand(self.n, -1, -1)).squeeze(-1)
-        return (q1 - self.td_target(batch)).abs()
-
-    def update_critic(self, batch, weights=None):
-        """One critic step (critic loss `mean(w (y - Q)^2)`); returns per-critic losses [2n] and |y - Q1| [n, B]."""
-        n, args = self.n, self.args
-        y = self.td_target(batch)  # [n, B]
-        x = self.joint(batch["obs"], batch["act"]).expand(n, -1, -1)
-        td = torch.cat([self.qf1(x), self.qf2(x)]).squeeze(-1) - y.repeat(2, 1)  # [2n, B]: Q1 rows, then Q2
-        sq = td.square()
-        qf_loss = (sq if weights is None else sq * weights).mean(1)  # [2n]
-        check_finite("critic_loss", qf_loss)  # before any step or mechanism reads the TD error
-        grads = torch.autograd.grad(qf_loss.sum(), self.qf_params)
-        clip_grad_norm_per_agent_(grads, args.max_grad_norm, n)
-        for p, g in zip(self.qf_params, grads):
-            p.grad = g
-        self.qf_optimizer.step()
-        return qf_loss.detach(), td[:n].detach().abs()
-
-    def update_actor(self, batch):
-        """Actor loss i: `-Q1_i(s, a_1, .., mu_i(o_i), .., a_n)`, others' actions from the batch (SPEC section 2)."""
-        n = self.n
-        pi = self.actor(batch["obs"].transpose(0, 1))  # [n, B, act_pad]
-        # Agent i's action enters Q1_i's first layer linearly, so Q1_i's layer-1 pre-activation is the
-        # batch input's plus (pi_i - a_i) @ (the rows of W1_i that read agent i's action): the same
-        # maths as rebuilding the joint input per agent, without n copies of it.
-        first = self.qf1.layers[0]
-        x = self.joint(batch["obs"], batch["act"]).expand(n, -1, -1)
-        w_own = first.weight[self.members, self.own_rows] * self.own_mask  # [n, act_pad, H]
-        h = torch.baddbmm(first(x), pi - batch["act"].transpose(0, 1), w_own)
-        q1 = self.qf1.forward_from_first(h)
-        actor_loss = -q1.mean(dim=(1, 2))  # [n]
-        check_finite("actor_loss", actor_loss)
-        grads = torch.autograd.grad(actor_loss.sum(), self.actor_params)
-        clip_grad_norm_per_agent_(grads, self.args.max_grad_norm, n)
-        for p, g in zip(self.actor_params, grads):
-            p.grad = g
-        self.actor_optimizer.step()
-        for target, net in ((self.target_actor, self.actor), (self.target_qf1, self.qf1), (self.target_qf2, self.qf2)):
-            soft_update_(target, net, self.args.tau)
-        return actor_loss.detach()
-# --- end shared ---
-
-
-RULES = {**COMMON_RULES, **TD3_RULES, **AEP_RULES, **MECHANISM_RULES}  # every numeric flag's allowed values
-
-
-def validate(args) -> None:
-    """Every check of the flags, in order; a one-line error naming the flag on the first bad one."""
-    check_args(args, RULES)
-    check_mechanism_args(args)
-    check_learning_starts(args)
-
-
-def main(args) -> None:
-    """Train (or evaluate, or resume) as the flags say."""
-    validate(args)
-    args.exp_name = args.exp_name or default_exp_name(args)
-    torch.set_num_threads(args.threads)
-    if args.cuda and not torch.cuda.is_available():
-        print("notice: --cuda asked for but no GPU is available; running on the CPU")
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-
-    # env setup; evaluation uses its own env and seed stream
-    env = make_env(args.env_id)
-    spec = EnvSpec(env)
-    ckpt = None
-    if args.resume:  # the run goes on with the flags it was started with, in its own folder
-        ckpt = read_checkpoint(args.resume, spec, args.env_id)
-        args, ignored = resume_args(args, ckpt["args"], sys.argv[1:])
-        if ignored:
-            print(f"notice: --resume takes the run's flags from its checkpoint; ignored: {' '.join(ignored)}")
-        if args.total_timesteps < ckpt["global_step"]:
-            sys.exit(f"error: --total-timesteps {args.total_timesteps} is below the checkpoint's step {ckpt['global_step']}")
-        run_dir = os.path.dirname(os.path.abspath(args.resume))
-    else:
-        run_dir = f"runs/{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    eval_env = make_env(args.env_id, render_mode="rgb_array" if args.capture_video else None)
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
-    eval_env.reset(seed=args.seed + EVAL_SEED_OFFSET)
-
-    if args.eval_only:
-        actor = load_actor(args.load, spec, args.env_id, device)
-        frames = [] if args.capture_video else None
-        result = evaluate(actor, spec, eval_env, args.env_id, args.eval_episodes, device, frames, args.eval_episodes)
-        print(f"{args.eval_episodes} episodes of {args.load}: " + ", ".join(f"{k}={v:.3f}" for k, v in result.items()))
-        if frames:
-            write_gif(os.path.join(os.path.dirname(os.path.abspath(args.load)), "videos", "eval.gif"), frames)
-        sys.exit(0)
-
-    agents = MATD3(spec, args, device)
-    if args.hsp:
-        rb = ClusteredReplayBuffer(args.buffer_size, spec, device, args.hsp_clusters, args.hsp_phi,
-                                   args.hsp_kmeans_iters, args.hsp_fit_samples, args.seed,
-                                   args.hsp_size_exponent, args.hsp_min_cluster_frac)
-    else:
-        rb = ReplayBuffer(args.buffer_size, spec, device)
-    aep = AdaptiveExploration(spec.n, args.aep_window, args.aep_m, args.aep_eta_up, args.aep_eta_down,
-                              args.aep_sigma_min, args.aep_sigma_max, device) if args.aep else None
-    ddu = DynamicDelay(args.ddu_alpha, args.ddu_period, args.ddu_band, args.ddu_low) if args.ddu else None
-    if args.load:
-        agents.actor.load_state_dict(load_actor(args.load, spec, args.env_id, device).state_dict())
-        agents.target_actor.load_state_dict(agents.actor.state_dict())
-    first_step, train_step, elapsed, ep_return = 0, 0, 0.0, 0.0
-    obs, _ = env.reset(seed=args.seed)
-    obs_np = spec.obs_array(obs)
-    if ckpt:
-        try:
-            load_learner_state(agents, ckpt["learner"])
-        except (RuntimeError, KeyError, ValueError) as e:
-            sys.exit(f"error: --resume {args.resume}: its networks do not fit this task ({type(e).__name__})")
-        rb.load_state_dict(ckpt["buffer"])
-        set_env_state(env, ckpt["env"])
-        set_env_state(eval_env, ckpt["eval_env"])
-        set_rng_state(ckpt["rng"])
-        if aep:
-            aep.load_state_dict(ckpt["aep"])
-        if ddu:
-            ddu.load_state_dict(ckpt["ddu"], device)
-        first_step, train_step, ep_return, obs_np = ckpt["global_step"], ckpt["train_step"], ckpt["ep_return"], ckpt["obs"]
-        elapsed = ckpt["elapsed"]
-        print(f"resuming {run_dir} at step {first_step}" + ("" if "storage" in ckpt["buffer"] else " with an empty replay buffer"))
-
-    if not ckpt:
-        run_dir = new_run_dir(run_dir)  # never an existing folder: two runs never mix their files
-    writer = SummaryWriter(run_dir, purge_step=first_step if ckpt else None)
-    if not ckpt:
-        writer.add_text(
-            "hyperparameters",
-            "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])),
-        )
-    eval_log = EvalLog(f"{run_dir}/eval.csv", keep_until=first_step if ckpt else None)
-    if ckpt:  # purge_step dropped the checkpoint's own evaluation from TensorBoard: write it again
-        relog_evaluation(writer, eval_log, first_step)
-    ckpt_path = f"{run_dir}/checkpoint.pt"
-
-    def write_checkpoint(next_step):
-        save_checkpoint(ckpt_path, {
-            **model_record(agents.actor, spec, args), "learner": learner_state(agents), "buffer": rb.state_dict(args.checkpoint_buffer),
-            "env": env_state(env), "eval_env": env_state(eval_env), "rng": rng_state(),
-            "global_step": next_step, "train_step": train_step, "ep_return": ep_return, "obs": obs_np,
-            "aep": aep.state_dict() if aep else None, "ddu": ddu.state_dict() if ddu else None,
-            "elapsed": time.time() - start_time,
-        })
-        return ckpt_path
-
-    stop = StopFlag()
-    act_mask = torch.zeros(spec.n, spec.act_pad, device=device)  # zero noise on padded action dims
-    for i, d in enumerate(spec.act_dims):
-        act_mask[i, :d] = 1.0
-    interval = ddu.interval if ddu else args.policy_frequency
-
-    def new_priority(batch):  # a stored transition's priority: its TD error under the current networks
-        td = agents.td_errors(batch).mean()
-        check_finite("stored_transition_td_error", td)
-        return td
-
-    start_time, learn_start, learn_steps = time.time() - elapsed, None, 0
-    global_step, stopped = first_step, False
-    try:
-        for global_step in range(first_step, args.total_timesteps):
-            # every step acts with the policy plus Gaussian noise (paper Table 1, step 5)
-            if aep:  # AEP replaces the linear schedule: one std per agent
-                sigma = aep.sigma.unsqueeze(1)
-            else:
-                sigma = linear_schedule(args.exploration_noise, args.exploration_noise_final, args.exploration_noise_decay_steps, global_step)
-            with torch.no_grad():
-                a = agents.actor(torch.from_numpy(obs_np).to(device).unsqueeze(1)).squeeze(1)
-                a = (a + torch.randn_like(a) * sigma * act_mask).clamp_(-1.0, 1.0)
-                actions = a.cpu().numpy()
-            next_obs, rewards, terminations, truncations, infos = env.step(spec.env_actions(actions))
-            next_obs_np = spec.obs_array(next_obs)
-            rew = [rewards[x] for x in spec.agents]
-            # a truncation (the 25-step limit) is not a termination: the target bootstraps (SPEC section 1)
-            done = [terminations[x] for x in spec.agents]
-            if args.hsp:  # stored with its TD error under the current networks as priority (Table 2, steps 7-8)
-                rb.add_prioritized(obs_np, actions, rew, next_obs_np, done, new_priority)
-            else:
-                rb.add(obs_np, actions, rew, next_obs_np, done)
-            ep_return += sum(rew)
-            obs_np = next_obs_np
-            if not env.agents:
-                writer.add_scalar("charts/episodic_return", ep_return, global_step)
-                for key, value in episode_metrics(infos, spec.agents[0]).items():  # e.g. captures, success_rate
-                    writer.add_scalar(f"charts/{key}", value, global_step)
-                obs, _ = env.reset()
-                obs_np, ep_return = spec.obs_array(obs), 0.0
-
-            if rb.size > args.learning_starts:
-                if learn_start is None:
-                    learn_start, learn_first = time.time(), global_step
-                if args.hsp:
-                    if train_step % args.hsp_refit_every == 0:  # at learning start, then every refit-every steps
-                        rb.refit()
-                    idx, weights = rb.sample_prioritized(args.batch_size)
-                    batch = rb.get(idx)
-                else:
-                    batch, weights = rb.sample(args.batch_size), None
-                qf_loss, td_abs = agents.update_critic(batch, weights)
-                train_step += 1
-                learn_steps += 1
-                # one TD error, three readers: delta_i (AEP), per-transition |delta| (HSP), TD_t (DDU)
-                delta = td_abs.mean(1)  # [n]
-                if aep:
-                    aep.update(delta)
-                if args.hsp:
-                    rb.update_priorities(idx, td_abs.mean(0))
-                if ddu:
-                    interval = ddu.update(delta.mean())
-                actor_loss = None
-                if train_step % interval == 0:  # the paper's "t mod I_t = 0"
-                    actor_loss = agents.update_actor(batch)
-                if train_step % 100 == 0:  # the only host syncs of the update path
-                    n = spec.n
-                    for i in range(n):
-                        writer.add_scalar(f"losses/qf1_loss_agent{i}", qf_loss[i].item(), global_step)
-                        writer.add_scalar(f"losses/qf2_loss_agent{i}", qf_loss[n + i].item(), global_step)
-                        writer.add_scalar(f"losses/td_error_agent{i}", td_abs[i].mean().item(), global_step)
-                        if actor_loss is not None:
-                            writer.add_scalar(f"losses/actor_loss_agent{i}", actor_loss[i].item(), global_step)
-                    writer.add_scalar("losses/qf1_loss", qf_loss[:n].mean().item(), global_step)
-                    writer.add_scalar("losses/qf2_loss", qf_loss[n:].mean().item(), global_step)
-                    writer.add_scalar("losses/td_error", td_abs.mean().item(), global_step)
-                    if actor_loss is not None:
-                        writer.add_scalar("losses/actor_loss", actor_loss.mean().item(), global_step)
-                    writer.add_scalar("charts/exploration_noise", aep.sigma.mean().item() if aep else sigma, global_step)
-                    if aep:
-                        for i in range(n):
-                            writer.add_scalar(f"aep/noise_std_agent{i}", aep.sigma[i].item(), global_step)
-                            writer.add_scalar(f"aep/threshold_agent{i}", aep.threshold[i].item(), global_step)
-                    if args.hsp:
-                        for k, (p, size) in enumerate(zip(rb.cluster_priorities(), rb.counts)):
-                            writer.add_scalar(f"hsp/priority_cluster{k}", p, global_step)
-                            writer.add_scalar(f"hsp/size_cluster{k}", size, global_step)
-                        writer.add_scalar("hsp/is_weight_mean", weights.mean().item(), global_step)
-                        for key, value in rb.diagnostics().items():  # what the sampling does to the batch (issue 10)
-                            writer.add_scalar(f"hsp/{key}", value, global_step)
-                    if ddu:
-                        writer.add_scalar("ddu/actor_interval", interval, global_step)
-                        writer.add_scalar("ddu/td_ewma", ddu.td_fast.item(), global_step)
-
-            last = global_step + 1 == args.total_timesteps
-            if (global_step + 1) % args.eval_every == 0 or last:  # the last step is always evaluated
-                frames = [] if args.capture_video and last else None
-                result = evaluate(agents.actor, spec, eval_env, args.env_id, args.eval_episodes, device, frames, 1)
-                if frames:
-                    write_gif(f"{run_dir}/videos/step{global_step + 1}.gif", frames)
-                for k, v in result.items():
-                    writer.add_scalar(f"eval/{k}", v, global_step + 1)
-                eval_log.write(global_step + 1, result)
-                sps = int((global_step + 1) / (time.time() - start_time))
-                writer.add_scalar("charts/SPS", sps, global_step + 1)
-                rate = (global_step + 1 - learn_first) / (time.time() - learn_start) if learn_start else sps  # while learning
-                eta = (args.total_timesteps - global_step - 1) / max(rate, 1e-9)
-                paper = f" paper_return={result['paper_return']:.2f}" if "paper_return" in result else ""
-                print(f"step={global_step + 1} team_return={result['team_return']:.2f}{paper} SPS={sps} ETA={eta / 60:.1f}min", flush=True)
-            if args.checkpoint_every and (global_step + 1) % args.checkpoint_every == 0:
-                write_checkpoint(global_step + 1)
-            if stop.requested:
-                print(f"stopped at step {global_step + 1}; checkpoint: {write_checkpoint(global_step + 1)} (continue with --resume)")
-                stopped = True
-                break
-        else:
-            if args.checkpoint_every and args.total_timesteps % args.checkpoint_every:
-                write_checkpoint(args.total_timesteps)  # the last step too, so --resume can extend the run
-            global_step = args.total_timesteps
-            elapsed = time.time() - start_time
-            learn_sps = learn_steps / (time.time() - learn_start) if learn_start else float("nan")
-            print(f"done: {global_step} steps in {elapsed:.1f}s, SPS={global_step / elapsed:.1f}, SPS while learning={learn_sps:.1f}")
-    except NonFiniteLoss as e:
-        sys.exit(f"error: non-finite {e} at step {global_step}; training stopped. "
-                 f"Checkpoint of the last finite state: {write_checkpoint(global_step + 1)}")
-    except WriteError as e:
-        sys.exit(f"error: {e}")
-    except OSError as e:  # eval.csv, a GIF, ...: say what failed and where
-        sys.exit(f"error: writing into {run_dir} failed at step {global_step}: {e}")
-    except KeyboardInterrupt:
-        print(f"aborted at step {global_step}; logs flushed, no checkpoint")
-        stopped = True
-    finally:
-        stop.shutting_down()
-        if args.save_model:
-            model_path = f"{run_dir}/{args.exp_name}.cleanrl_model"
-            try:
-                save_model(model_path, agents.actor, spec, args)
-                print(f"model saved to {model_path}")
-            except (OSError, RuntimeError) as e:
-                print(f"error: could not save the model to {model_path}: {e}", file=sys.stderr)
-        eval_log.close()
-        writer.close()
-        env.close()
-        eval_env.close()
-    if stopped:
-        sys.exit(EXIT_STOPPED)  # not finished: a sweep must not count it as done
 
 
 if __name__ == "__main__":

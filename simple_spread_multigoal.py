@@ -1,4 +1,4 @@
-"""simple_spread_multigoal: the paper's third task, in our definition (SPEC section 7).
+"""simple_spread_multigoal: the paper's third task, in our definition (docs/reading.md section 11).
 
 The paper (Wang et al. 2025) names "Simple_Spread_Multigoal" without defining it beyond "higher
 non-stationarity"; this is our reading. It is mpe2's simple_spread_v3 (same N, observation layout

@@ -39,13 +39,14 @@ if __name__ == "__main__":
     rb.priority[:] = np.random.default_rng(0).uniform(0.01, 1.0, cli.size)
     rb.counts[0], rb.sums[0] = cli.size, rb.priority.sum()  # everything in cluster 0, as before the first fit
     rb.members[0] = np.arange(cli.size)
-    rb.where[:] = np.arange(cli.size)
+    rb.member_pos[:] = np.arange(cli.size)
     refit, _ = timed(rb.refit, 3)
     sample, (slots, _) = timed(lambda: rb.sample_prioritized(1024), 200)
     td = torch.rand(1024)
     update, _ = timed(lambda: rb.update_priorities(slots, td), 200)
     obs, act = np.zeros((3, 18), np.float32), np.zeros((3, 5), np.float32)
-    insert, _ = timed(lambda: rb.add_prioritized(obs, act, [0.0] * 3, obs, [0.0] * 3, lambda b: torch.tensor(0.5)), 2000)
+    rb.td_errors = lambda batch: torch.tensor(0.5)  # a fixed TD error: the learner is not timed
+    insert, _ = timed(lambda: rb.add(obs, act, [0.0] * 3, obs, [0.0] * 3), 2000)
     print(f"HSP at {cli.size} stored transitions, 8 clusters, torch threads 1:")
     print(f"  refit (standardise + k-means on 50k + reassign all): {refit * 1e3:8.1f} ms")
     print(f"  sample a batch of 1024 with IS weights:             {sample * 1e3:8.3f} ms")

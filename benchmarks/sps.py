@@ -35,7 +35,12 @@ def mlp(d_in, d_out, tanh_out=False):
 
 
 class PerAgentMATD3:
-    """The reference: one actor, two critics and two Adams per agent, updated in a loop over agents."""
+    """The textbook per-agent MATD3, and the clearest statement of its maths: one actor, two critics and two Adams
+    per agent, updated in a loop over agents (docs/reading.md sections 2-3).
+
+    matd3.py's batched `MATD3` computes the same updates for all agents at once; tests/test_equivalence.py
+    checks that the two stay equal, step for step. Here it is also the speed reference.
+    """
 
     def __init__(self, spec, args):
         self.spec, self.args, n = spec, args, spec.n
@@ -123,7 +128,7 @@ def run_reference(env_id, steps, seed=1):
             obs_np = spec.obs_array(env.reset()[0])
         if rb.size > args.learning_starts:
             start = start or time.time()
-            batch = rb.sample(args.batch_size)
+            batch, _, _ = rb.sample(args.batch_size)  # (batch, unit IS weights, slots)
             learner.update_critic(batch)
             train_step += 1
             if train_step % args.policy_frequency == 0:

@@ -1,4 +1,4 @@
-"""AEP (Eq. 6-7, SPEC section 4): the per-agent noise std follows the TD error."""
+"""AEP (Eq. 6 and Eq. 7, docs/reading.md section 7): the per-agent noise std follows the TD error."""
 import pytest
 import torch
 

@@ -1,4 +1,4 @@
-"""DDU (Eq. 13, Table 3, SPEC section 6): the actor interval follows the TD-error trend."""
+"""DDU (Eq. 13, Table 3, docs/reading.md section 9): the actor interval follows the TD-error trend."""
 import pytest
 import torch
 

@@ -1,4 +1,6 @@
-"""The batched networks compute the same maths as separate per-agent networks and optimisers."""
+"""The batched networks compute the same maths as separate per-agent networks and optimisers: matd3.py's `MATD3`
+against `PerAgentMATD3` in benchmarks/sps.py, the textbook per-agent MATD3 (one actor, two critics and two Adams
+per agent, a loop over agents)."""
 import pytest
 import torch
 
@@ -60,8 +62,8 @@ def test_batched_matd3_equals_per_agent_networks(env_id):
                [term[a] for a in spec.agents])
         obs = next_obs if env.agents else env.reset()[0]
     for step in range(1, 7):
-        batch = rb.sample(256)
-        batched.update_critic(batch)
+        batch, weights, _ = rb.sample(256)  # uniform replay: unit IS weights
+        batched.update_critic(batch, weights)
         ref.update_critic(batch)
         if step % 2 == 0:
             batched.update_actor(batch)

@@ -1,4 +1,4 @@
-"""HSP (Eq. 8-12, SPEC section 5): clustered prioritised replay."""
+"""HSP (Eq. 8 to Eq. 12, docs/reading.md section 8): clustered prioritised replay."""
 import numpy as np
 import pytest
 import torch
@@ -18,7 +18,8 @@ def make_buffer(capacity=1000, k=2, phi=0.4, seed=0, **remedies):
 
 def add(rb, obs_value, priority):
     obs = np.full((1, 4), obs_value, dtype=np.float32)
-    return rb.add_prioritized(obs, np.zeros((1, 5), np.float32), [0.0], obs, [0.0], lambda batch: torch.tensor(priority))
+    rb.td_errors = lambda batch: torch.tensor(priority)  # the learner's |y - Q1| of the new transition
+    return rb.add(obs, np.zeros((1, 5), np.float32), [0.0], obs, [0.0])
 
 
 def two_group_buffer(n_a=30, n_b=10, prio_a=1.0, prio_b=3.0, **remedies):
@@ -41,7 +42,7 @@ def check_bookkeeping(rb):
     for c in range(rb.k):
         members = rb.members[c, : rb.counts[c]]
         assert sorted(members) == sorted(np.flatnonzero(rb.cluster[:n] == c))
-        np.testing.assert_array_equal(rb.where[members], np.arange(rb.counts[c]))
+        np.testing.assert_array_equal(rb.member_pos[members], np.arange(rb.counts[c]))
 
 
 def test_cluster_probabilities_eq8_eq9():

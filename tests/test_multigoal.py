@@ -1,4 +1,4 @@
-"""simple_spread_multigoal (SPEC section 7): API, seeding, captures, rewards, rendering."""
+"""simple_spread_multigoal (docs/reading.md section 11): API, seeding, captures, rewards, rendering."""
 import os
 import shutil
 import subprocess

@@ -263,3 +263,19 @@ def test_reader_of_stdout_going_away_does_not_break_the_run(tmp_path):
     assert proc.wait(timeout=300) == 0 and "Traceback" not in err and "Exception" not in err, err
     with open(os.path.join(run_dir(tmp_path), "eval.csv")) as f:
         assert f.read().splitlines()[-1].startswith("300,")
+
+
+def test_second_ctrl_c_while_shutting_down_is_clean(tmp_path):
+    """Ctrl-C, then Ctrl-C again while the run writes its checkpoint, model and logs: no traceback."""
+    proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "matd3.py"), *FLAGS, "--save-model"], cwd=tmp_path,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    for line in proc.stdout:
+        if line.startswith("step=300"):
+            proc.send_signal(signal.SIGINT)
+        if line.startswith("stopped at step"):
+            proc.send_signal(signal.SIGINT)  # during the shutdown
+            proc.send_signal(signal.SIGINT)
+            break
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 75 and "Traceback" not in err and "Exception" not in err, err
+    assert glob.glob(str(tmp_path / "runs" / "*" / "checkpoint.pt"))

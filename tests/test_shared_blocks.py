@@ -1,45 +1,72 @@
-"""The blocks that the scripts repeat (marked `# --- shared: NAME ---`) stay identical across files."""
+"""What the scripts repeat stays identical: every top-level function, class and constant that two or more of
+them define has the same source (its `ast` segment, comments inside it included) in each, wherever each
+script puts it, unless it is one of the few that are each script's own (SCRIPT_OWN)."""
+
+import ast
 import os
-import re
 
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPTS = ["maddpg.py", "matd3.py", "matd3_ahd.py"]
-# every block that must exist, and in which scripts
+# The pieces that must be shared, and by which scripts (so that renaming one copy cannot hide a difference).
+ALL = """EVAL_SEED_OFFSET COMMON_RULES check_args parse_args make_env EnvSpec BatchedLinear BatchedMLP
+clip_grad_norm_per_agent_ make_adam soft_update_ linear_schedule ReplayBuffer check_buffer_memory evaluate EvalLog
+Run model_record load_actor save_checkpoint resume restore StopFlag signals_deferred PipeSafeStdout""".split()
 EXPECTED = {
-    "validation": SCRIPTS,
-    "env helpers": SCRIPTS,
-    "networks": SCRIPTS,
-    "replay buffer": SCRIPTS,
-    "evaluation": SCRIPTS,
-    "checkpoints": SCRIPTS,
-    "aep": ["maddpg.py", "matd3_ahd.py"],
-    "matd3 learner": ["matd3.py", "matd3_ahd.py"],
+    **dict.fromkeys(ALL, SCRIPTS),
+    **dict.fromkeys(
+        ("AEP_RULES", "AdaptiveExploration", "aep_threshold", "aep_sigma", "prefixed_flags"),
+        ["maddpg.py", "matd3_ahd.py"],
+    ),
+    **dict.fromkeys(("TD3_RULES", "td3_target", "smoothed_target_actions", "MATD3"), ["matd3.py", "matd3_ahd.py"]),
 }
+# Each script's own: its flags, its loop and logging, its table of rules and their check.
+SCRIPT_OWN = {"Args", "main", "log_update", "RULES", "validate"}
 
 
-def blocks(path):
-    text = open(os.path.join(ROOT, path)).read()
+def definitions(script):
+    """name -> source of every top-level def, class and assignment to one name (with its decorators)."""
+    with open(os.path.join(ROOT, script)) as f:
+        text = f.read()
+    lines = text.splitlines(keepends=True)
     found = {}
-    for m in re.finditer(r"^# --- shared: (.+?) ---\n(.*?)^# --- end shared ---$", text, re.S | re.M):
-        assert m.group(1) not in found, f"{path}: block {m.group(1)!r} appears twice"
-        found[m.group(1)] = m.group(2)
-    opened = len(re.findall(r"^# --- shared: ", text, re.M))
-    assert opened == len(found), f"{path}: an unclosed shared block"
+    for node in ast.parse(text).body:
+        if isinstance(node, (ast.FunctionDef, ast.ClassDef)):
+            name = node.name
+        elif isinstance(node, ast.Assign) and len(node.targets) == 1 and isinstance(node.targets[0], ast.Name):
+            name = node.targets[0].id
+        elif isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+            name = node.target.id
+        else:
+            continue
+        assert name not in found, f"{script}: {name} is defined twice"
+        start = min([node.lineno] + [d.lineno for d in getattr(node, "decorator_list", [])])
+        found[name] = "".join(lines[start - 1 : node.end_lineno])
     return found
 
 
+@pytest.fixture(scope="module")
+def defs():
+    return {script: definitions(script) for script in SCRIPTS}
+
+
 @pytest.mark.parametrize("name", sorted(EXPECTED))
-def test_shared_block_identical(name):
-    copies = {script: blocks(script).get(name) for script in SCRIPTS}
-    holders = [s for s, b in copies.items() if b is not None]
-    assert holders == EXPECTED[name], f"block {name!r} found in {holders}"
-    first = copies[holders[0]]
-    for script in holders[1:]:
-        assert copies[script] == first, f"block {name!r} differs between {holders[0]} and {script}"
+def test_expected_pieces_are_where_they_belong(name, defs):
+    assert [s for s in SCRIPTS if name in defs[s]] == EXPECTED[name]
 
 
-def test_no_unexpected_blocks():
-    names = set().union(*(blocks(s) for s in SCRIPTS))
-    assert names == set(EXPECTED)
+def test_every_repeated_piece_is_identical(defs):
+    names = set().union(*(defs[s] for s in SCRIPTS)) - SCRIPT_OWN
+    checked = 0
+    for name in sorted(names):
+        holders = [s for s in SCRIPTS if name in defs[s]]
+        for script in holders[1:]:
+            assert defs[script][name] == defs[holders[0]][name], f"{name} differs between {holders[0]} and {script}"
+        checked += len(holders) > 1
+    assert checked >= len(EXPECTED)
+
+
+def test_each_script_keeps_its_own_pieces(defs):
+    for script in SCRIPTS:
+        assert SCRIPT_OWN <= set(defs[script]), script

@@ -46,9 +46,9 @@ def test_hsp_gets_the_td_errors_of_the_batch_just_updated(tmp_path, monkeypatch)
             log.append(("update", slots.clone(), td.clone()))
             super().update_priorities(slots, td)
 
-        def add_prioritized(self, obs, act, rew, next_obs, done, td_error_fn):
+        def add(self, obs, act, rew, next_obs, done):
             before = torch.get_rng_state()
-            slot = super().add_prioritized(obs, act, rew, next_obs, done, td_error_fn)
+            slot = super().add(obs, act, rew, next_obs, done)
             after = torch.get_rng_state()
             torch.set_rng_state(before)  # the same target-smoothing noise as the script's own call
             expected = float(learners[0].td_errors(self.get(torch.tensor([slot]))).mean()) + 1e-6
@@ -61,7 +61,7 @@ def test_hsp_gets_the_td_errors_of_the_batch_just_updated(tmp_path, monkeypatch)
             super().__init__(*a, **k)
             learners.append(self)
 
-        def update_critic(self, batch, weights=None):
+        def update_critic(self, batch, weights):
             losses, td = super().update_critic(batch, weights)
             log.append(("critic", batch["obs"].clone(), weights.clone(), td.clone()))
             return losses, td
@@ -137,7 +137,7 @@ def test_is_weights_reach_the_critic_loss():
     torch.manual_seed(1)
     loss_w, _ = weighted.update_critic(batch, weights)
     torch.manual_seed(1)
-    loss_1, _ = unit.update_critic(batch, None)
+    loss_1, _ = unit.update_critic(batch, torch.ones(32))  # uniform replay's unit weights
     torch.testing.assert_close(loss_w, expected)
     assert not torch.allclose(loss_w, loss_1)
     changed = [not torch.equal(a, b) for a, b in zip(weighted.qf1.parameters(), unit.qf1.parameters())]
