@@ -316,3 +316,52 @@ def test_no_hsp_section_without_hsp_data(tmp_path):
     flat_run(tmp_path, "simple_spread_v3", "matd3", 1, -50.0)
     text = report_text(tmp_path)
     assert "## HSP" not in text and not (tmp_path / "rep" / "hsp_diagnostics.png").exists()
+
+
+def test_paper_numbers_stand_beside_the_ablations(tmp_path):
+    env = "simple_speaker_listener_v4"
+    for label in ("matd3_aep", "maddpg_aep", "matd3_hsp", "matd3_ddu", "matd3_ahd"):
+        fake_run(tmp_path, env, label, 1, [-20.0] * 10)
+    fake_run(tmp_path, env, "matd3_hsp_beta1", 1, [-20.0] * 10)  # a variant the paper has no number for
+    text = report_text(tmp_path)
+    best = text[text.index("| best smoothed: mean", text.index("## paper_return")):]
+    best = best[: best.index("\n\n")]
+    assert "| paper (Tables 6, 8, 9) |" in best
+    rows = {line.split(" | ")[1]: line for line in best.splitlines()[2:]}
+    assert rows["matd3_aep"].endswith("| -10.37 (T6) |") and rows["maddpg_aep"].endswith("| -11.78 (T6) |")
+    assert rows["matd3_ddu"].endswith("| -10.13 (T8) |") and rows["matd3_ahd"].endswith("| -10.27 (T9) |")
+    assert rows["matd3_hsp"].endswith("| n/a |") and rows["matd3_hsp_beta1"].endswith("| n/a |")
+    std = text[text.index("| last-20% std: mean", text.index("## paper_return")):]
+    std = {line.split(" | ")[1]: line for line in std[: std.index("\n\n")].splitlines()[2:]}
+    assert std["matd3_hsp"].endswith("| 4.06 (T7) |") and std["matd3_aep"].endswith("| n/a |")
+    final = text[text.index("| final: mean", text.index("## paper_return")):]
+    assert "| paper, mean +- std (Table 10) |" in final.splitlines()[0]
+    assert "-9.87 +- 1.15 (T10) |" in final[: final.index("\n\n")]
+    # team_return tables carry no paper column: the paper reports on its own scale only
+    team = text[text.index("## team_return"):text.index("## paper_return")]
+    assert "(T9)" not in team and "Table" not in team.split("\n\n")[1].splitlines()[0]
+
+
+def test_ddu_interval_shares_by_hand(tmp_path):
+    env = "simple_spread_v3"
+    intervals = [1, 1, 2, 4, 1, 2, 3, 1]  # shares 4/8, 2/8, 1/8, 1/8; mean 15/8
+    mech = [(100 * (k + 1), "ddu/actor_interval", v) for k, v in enumerate(intervals)]
+    fake_run(tmp_path, env, "matd3_ddu", 1, [-50.0] * 5, mech=mech)
+    fake_run(tmp_path, env, "matd3_ddu", 2, [-50.0] * 5, mech=[(100, "ddu/actor_interval", 2.0)])
+    fake_run(tmp_path, env, "matd3", 1, [-50.0] * 5)  # no DDU: no row
+    runs = report.load_runs([str(tmp_path)])
+    np.testing.assert_allclose(report.ddu_shares(runs[(env, "matd3_ddu")][0]), [0.5, 0.25, 0.125, 0.125])
+    assert report.ddu_shares(runs[(env, "matd3")][0]) is None
+    text = report_text(tmp_path)
+    section = text[text.index("## DDU: the actor interval"):]
+    assert f"| {env} | matd3_ddu | seed1 | 50.0% | 25.0% | 12.5% | 12.5% | 1.88 |" in section
+    assert f"| {env} | matd3_ddu | seed2 | 0.0% | 100.0% | 0.0% | 0.0% | 2.00 |" in section
+    assert "| matd3 |" not in section
+    with open(tmp_path / "rep" / "ddu_intervals.png", "rb") as f:
+        assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+def test_no_ddu_section_without_ddu_data(tmp_path):
+    flat_run(tmp_path, "simple_spread_v3", "matd3", 1, -50.0)
+    text = report_text(tmp_path)
+    assert "## DDU" not in text and not (tmp_path / "rep" / "ddu_intervals.png").exists()

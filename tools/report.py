@@ -54,8 +54,11 @@ that the scale does not move as runs are added; later runs may score above 1), f
 simple_spread_multigoal, which has no learned runs yet, the README's scripted policy (-38.68).
 
 Wording: counts are singular or plural as they should be ("1 seed", "3 seeds", "1 task").
-Both return scales are reported; for `paper_return` the paper's own Table 9 and Table 10 numbers
-stand beside ours.
+Both return scales are reported; for `paper_return` the paper's own numbers (Tables 6-10, see
+PAPER_BEST) stand beside ours.
+
+DDU, for runs whose mechanisms.csv has ddu/actor_interval: the share of the logged training steps at
+each interval 1-4 per seed (ddu_intervals.png and a table).
 
 HSP (issue 10), for runs whose mechanisms.csv has hsp/ tags: per logged step, each cluster's share
 of the batch P(C_k) and the diagnostics batch_share_max, min_cluster_frac, oversampling_max,
@@ -99,18 +102,49 @@ REFERENCES = {
         "best": (-38.68, "scripted policy, agent i steers to landmark i (README, benchmarks/multigoal_reference.py)"),
     },
 }
-# Wang et al. 2025, Table 9 (average maximum cumulative reward after convergence) and Table 10
-# (final mean +- std over the last 1e5 steps; the text lost the minus signs, restored here).
-PAPER_TABLE9 = {
-    "simple_speaker_listener_v4": {"matd3_ahd": -10.266, "matd3": -10.0327, "maddpg": -12.4876},
-    "simple_spread_v3": {"matd3_ahd": -132.791, "matd3": -140.415, "maddpg": -177.941},
-    "simple_spread_multigoal": {"matd3_ahd": -70.6516, "matd3": -76.0813, "maddpg": -94.1553},
+# Wang et al. 2025, on the paper_return scale, beside the metric of ours that has the same form. The
+# text lost the minus signs of Tables 6 and 10; they are restored here.
+# - "best smoothed": Table 9 (MATD3_AHD, MATD3, MADDPG: "average maximum cumulative rewards after
+#   convergence"), Table 6 (MATD3_AEP, MADDPG_AEP: the same words) and Table 8 (MATD3_DDU: "average
+#   cumulative reward after 10,000 episodes"). The MATD3 and MADDPG entries of all three tables are the
+#   same numbers, so the paper computed them one way; we read them as one form.
+# - "last-20% std": Table 7 (the std of the evaluation rewards after 10,000 episodes).
+# - "final": Table 10 (mean +- std over the last 1e5 steps); its multigoal MATD3 and MADDPG entries
+#   repeat the spread ones, as in the paper.
+PAPER_BEST = {  # label -> (value, table)
+    "simple_speaker_listener_v4": {"matd3_ahd": (-10.266, 9), "matd3": (-10.0327, 9), "maddpg": (-12.4876, 9),
+                                   "matd3_aep": (-10.3703, 6), "maddpg_aep": (-11.7825, 6), "matd3_ddu": (-10.135, 8)},
+    "simple_spread_v3": {"matd3_ahd": (-132.791, 9), "matd3": (-140.415, 9), "maddpg": (-177.941, 9),
+                         "matd3_aep": (-136.483, 6), "maddpg_aep": (-165.946, 6), "matd3_ddu": (-137.004, 8)},
+    "simple_spread_multigoal": {"matd3_ahd": (-70.6516, 9), "matd3": (-76.0813, 9), "maddpg": (-94.1553, 9),
+                                "matd3_aep": (-73.5716, 6), "maddpg_aep": (-95.2052, 6), "matd3_ddu": (-73.7779, 8)},
+}
+PAPER_TABLE7 = {
+    "simple_speaker_listener_v4": {"maddpg": 4.8382, "matd3": 4.2688, "matd3_hsp": 4.0644},
+    "simple_spread_v3": {"maddpg": 17.6133, "matd3": 14.2733, "matd3_hsp": 13.7763},
+    "simple_spread_multigoal": {"maddpg": 19.2530, "matd3": 19.3310, "matd3_hsp": 17.9901},
 }
 PAPER_TABLE10 = {
     "simple_speaker_listener_v4": {"matd3_ahd": (-9.872, 1.152), "matd3": (-9.316, 0.652), "maddpg": (-12.029, 1.569)},
     "simple_spread_v3": {"matd3_ahd": (-82.331, 2.115), "matd3": (-73.764, 2.966), "maddpg": (-85.322, 2.389)},
     "simple_spread_multigoal": {"matd3_ahd": (-82.337, 2.123), "matd3": (-73.764, 2.966), "maddpg": (-85.322, 2.389)},
 }
+
+
+def paper_cell(metric, env, label):
+    """The paper's number for one of our metrics (paper_return scale), or None where it has none."""
+    if metric == "final":
+        found = PAPER_TABLE10.get(env, {}).get(label)
+        return None if found is None else f"{found[0]:.2f} +- {found[1]:.2f} (T10)"
+    if metric == "best smoothed":
+        found = PAPER_BEST.get(env, {}).get(label)
+        return None if found is None else f"{fmt(found[0])} (T{found[1]})"
+    found = PAPER_TABLE7.get(env, {}).get(label)
+    return None if found is None else f"{fmt(found)} (T7)"
+
+
+PAPER_HEADER = {"final": "paper, mean +- std (Table 10)", "best smoothed": "paper (Tables 6, 8, 9)",
+                "last-20% std": "paper (Table 7)"}
 NAN_CI = (float("nan"), float("nan"))
 
 
@@ -384,23 +418,22 @@ def difference_note(methods):
 
 
 def metric_table(table, name, scale):
+    paper = scale == "paper_return"
     header = f"| task | algorithm | seeds | {name}: mean +- std | 95% CI | per seed |"
-    if scale == "paper_return" and name == "final":
-        header += " paper Table 10 (mean +- std) |"
-    if scale == "paper_return" and name == "best smoothed":
-        header += " paper Table 9 |"
+    if paper:
+        header += f" {PAPER_HEADER[name]} |"
     lines = [header, "|" + "---|" * (header.count("|") - 1)]
     for (env, label), m in sorted(table.items()):
         s = m[name]
         spread = f"+- {fmt(s['std'])}" if len(s["values"]) > 1 else "(one seed)"
         lines.append(f"| {env} | {label} | {len(s['values'])} | {fmt(s['mean'])} {spread} | {fmt_ci(s['ci'])} | "
                      f"{fmt_seeds(s['seeds'], s['values'])} |")
-        if scale == "paper_return" and name == "final":
-            t10 = PAPER_TABLE10.get(env, {}).get(label)
-            lines[-1] += f" {'n/a' if t10 is None else f'{t10[0]:.2f} +- {t10[1]:.2f}'} |"
-        if scale == "paper_return" and name == "best smoothed":
-            lines[-1] += f" {fmt(PAPER_TABLE9.get(env, {}).get(label))} |"
+        if paper:
+            lines[-1] += f" {paper_cell(name, env, label) or 'n/a'} |"
     lines += ["", interval_note([len(m[name]["values"]) for m in table.values()]), ""]
+    if paper:
+        lines += ["Paper: Wang et al. 2025 (10 seeds, 5e5 steps), minus signs of Tables 6 and 10 restored; "
+                  "T6/T8/T9/T7/T10 name the table. A row is comparable to the paper only at 5e5 steps.", ""]
     return lines
 
 
@@ -566,6 +599,57 @@ def noise_figure(runs, path):
                "noise std (mean over seeds)")
     save(fig, path)
     return True
+
+
+# --- DDU: the actor interval that Eq. 13 / Table 3 chose ---------------------------------------
+
+DDU_INTERVALS = (1, 2, 3, 4)  # Table 3's range of the actor / target update interval
+
+
+def ddu_shares(run):
+    """Share of the logged training steps (one log per 100) at each interval of DDU_INTERVALS, or None
+    for a run without ddu/actor_interval."""
+    values = [int(round(float(r["value"]))) for r in run["mech"] if r["tag"] == "ddu/actor_interval"]
+    if not values:
+        return None
+    values = np.array(values)
+    return np.array([np.mean(values == i) for i in DDU_INTERVALS])
+
+
+def ddu_report(runs, out):
+    """The DDU interval histogram (ddu_intervals.png) and its table; [] when no run has DDU data."""
+    found = {}
+    for key, seeds in sorted(runs.items()):
+        per_seed = [(s["seed"], ddu_shares(s)) for s in seeds]
+        per_seed = [(seed, shares) for seed, shares in per_seed if shares is not None]
+        if per_seed:
+            found[key] = per_seed
+    if not found:
+        return []
+    cols = min(3, len(found))
+    rows = -(-len(found) // cols)
+    fig, axes = grid(rows, cols, 5.0, 3.2)
+    for ax in axes.flat[len(found):]:
+        ax.set_visible(False)
+    for ax, ((env, label), per_seed) in zip(axes.flat, found.items()):
+        shares = np.array([sh for _, sh in per_seed])
+        ax.bar(DDU_INTERVALS, shares.mean(0), color="tab:blue", alpha=0.6, label="mean over seeds")
+        for k, sh in enumerate(shares):
+            ax.plot(DDU_INTERVALS, sh, "o", color="black", ms=3, label="one seed" if k == 0 else None)
+        ax.set_xticks(DDU_INTERVALS)
+        finish(ax, f"{env} / {label}: DDU interval ({plural(len(per_seed), 'seed')})", "actor interval I_t",
+               "share of training steps")
+    save(fig, os.path.join(out, "ddu_intervals.png"))
+    header = "| task | algorithm | seed | " + " | ".join(f"I = {i}" for i in DDU_INTERVALS) + " | mean I |"
+    lines = ["## DDU: the actor interval", "", "![DDU interval histogram](ddu_intervals.png)", "", header,
+             "|" + "---|" * (header.count("|") - 1)]
+    for (env, label), per_seed in found.items():
+        for seed, sh in per_seed:
+            cells = " | ".join(f"{100 * x:.1f}%" for x in sh)
+            lines.append(f"| {env} | {label} | {seed} | {cells} | {float(np.dot(DDU_INTERVALS, sh)):.2f} |")
+    lines += ["", "Share of the logged training steps (ddu/actor_interval, one log per 100 training steps, so "
+              "the share of training time after learning starts) at each interval; MATD3's fixed interval is 2.", ""]
+    return lines
 
 
 # --- HSP: what the clustered sampling does to the batch (issue 10) ----------------------------
@@ -943,6 +1027,7 @@ def write_report(folders, out):
     lines += across_tasks(runs)
     if noise_figure(runs, os.path.join(out, "aep_noise.png")):
         lines += ["## AEP noise", "", "![AEP noise std per agent](aep_noise.png)", ""]
+    lines += ddu_report(runs, out)
     lines += hsp_report(runs, out)
     with open(os.path.join(out, "report.md"), "w") as f:
         f.write("\n".join(lines))
