@@ -365,3 +365,23 @@ def test_no_ddu_section_without_ddu_data(tmp_path):
     flat_run(tmp_path, "simple_spread_v3", "matd3", 1, -50.0)
     text = report_text(tmp_path)
     assert "## DDU" not in text and not (tmp_path / "rep" / "ddu_intervals.png").exists()
+
+
+def test_baselines_flag_compares_with_any_label(tmp_path):
+    import subprocess
+
+    env = "simple_speaker_listener_v4"
+    flat_run(tmp_path, env, "matd3_ahd", 1, -20.0)
+    flat_run(tmp_path, env, "matd3_ahd", 2, -22.0)
+    flat_run(tmp_path, env, "matd3_ahd_beta1", 1, -15.0)
+    flat_run(tmp_path, env, "matd3_ahd_beta1", 2, -17.0)
+    with open(report.write_report([str(tmp_path)], str(tmp_path / "rep"), ("matd3_ahd",))) as f:
+        text = f.read()
+    assert "vs matd3_ahd: relative [95% CI]" in text and "vs maddpg" not in text
+    row = next(line for line in text.splitlines() if line.startswith(f"| {env} | matd3_ahd_beta1 | +"))
+    assert row.startswith(f"| {env} | matd3_ahd_beta1 | +{100 * 5 / 21:.1f}% ") and "| +5.00 " in row
+    tool = os.path.join(ROOT, "tools", "report.py")
+    bad = subprocess.run([sys.executable, tool, str(tmp_path), "--out", str(tmp_path / "r"), "--baselines", "nope"],
+                         capture_output=True, text=True)
+    assert bad.returncode != 0 and bad.stderr.strip().splitlines() == [
+        f"error: --baselines: no finished runs labelled nope under {tmp_path}"]

@@ -83,7 +83,7 @@ from scipy import stats
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FINAL_FRACTION = 0.2
 SMOOTH_WINDOW = 10
-BASELINES = ("matd3", "maddpg")
+BASELINES = ("matd3", "maddpg")  # default of --baselines
 BOOTSTRAP_MIN_RUNS = 10  # per group; fewer: Student-t / Welch
 N_RESAMPLES = 10_000
 CONFIDENCE = 0.95
@@ -437,15 +437,15 @@ def metric_table(table, name, scale):
     return lines
 
 
-def improvement_table(table, scale):
+def improvement_table(table, scale, baselines=BASELINES):
     lines = [f"Improvement of the final {scale} over the baselines: relative, 100 * (mean A - mean B) / |mean B| "
              "(the paper's formula), and the raw difference mean A - mean B:", ""]
-    header = "| task | algorithm |" + "".join(f" vs {b}: relative [95% CI] | vs {b}: A - B [95% CI] |" for b in BASELINES)
+    header = "| task | algorithm |" + "".join(f" vs {b}: relative [95% CI] | vs {b}: A - B [95% CI] |" for b in baselines)
     lines += [header, "|" + "---|" * (header.count("|") - 1)]
     methods = set()
     for (env, label), m in sorted(table.items()):
         cells = []
-        for base in BASELINES:
+        for base in baselines:
             if (env, base) in table and base != label:
                 a, b = m["final"]["values"], table[(env, base)]["final"]["values"]
                 point, rel_ci, method = relative_improvement(a, b)
@@ -1002,7 +1002,7 @@ def hsp_report(runs, out):
     return hsp_section(hsp, figures)
 
 
-def write_report(folders, out):
+def write_report(folders, out, baselines=BASELINES):
     runs = load_runs(folders)
     if not runs:
         sys.exit(f"error: no finished runs (DONE) under {', '.join(folders)}")
@@ -1020,7 +1020,7 @@ def write_report(folders, out):
         lines += [f"## {scale}", ""]
         for name in METRICS:
             lines += metric_table(table, name, scale)
-        lines += improvement_table(table, scale)
+        lines += improvement_table(table, scale, baselines)
         counts = curve_figure(runs, scale, os.path.join(out, f"curves_{scale}.png"))
         if counts:
             lines += [f"![learning curves, {scale}](curves_{scale}.png)", "", curve_note(counts), ""]
@@ -1038,8 +1038,14 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("folders", nargs="+", help="sweep output folders")
     parser.add_argument("--out", required=True, help="folder for report.md and the figures")
+    parser.add_argument("--baselines", nargs="+", default=list(BASELINES), metavar="LABEL",
+                        help=f"labels every algorithm is compared with (default: {' '.join(BASELINES)})")
     cli = parser.parse_args()
     for folder in cli.folders:
         if not os.path.isdir(folder):
             sys.exit(f"error: {folder} is not a folder")
-    print(f"wrote {write_report(cli.folders, cli.out)}")
+    runs = load_runs(cli.folders)
+    missing = [b for b in cli.baselines if not any(label == b for _, label in runs)]
+    if missing:
+        sys.exit(f"error: --baselines: no finished runs labelled {', '.join(missing)} under {', '.join(cli.folders)}")
+    print(f"wrote {write_report(cli.folders, cli.out, tuple(cli.baselines))}")
