@@ -385,3 +385,42 @@ def test_baselines_flag_compares_with_any_label(tmp_path):
                          capture_output=True, text=True)
     assert bad.returncode != 0 and bad.stderr.strip().splitlines() == [
         f"error: --baselines: no finished runs labelled nope under {tmp_path}"]
+
+
+def nav_run(root, env, label, seed, success):
+    """A robot-task run: eval.csv with team_return and the episode metrics; success per evaluation."""
+    run = root / env / label / f"seed{seed}"
+    (run / "runs" / "x").mkdir(parents=True)
+    with open(run / "runs" / "x" / "eval.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["global_step", "team_return", "success_rate", "collision_rate", "arrivals", "steps"])
+        for k, s in enumerate(success):
+            w.writerow([1000 * (k + 1), 10 * s, s, 1 - s, 3 * s, 100])
+    (run / "DONE").write_text("1 s\n")
+
+
+def test_episode_metrics_beside_the_reference_policies(tmp_path):
+    env = "multi_robot_nav_obstacles"
+    nav_run(tmp_path, env, "matd3", 1, [0.0] * 8 + [0.6, 0.8])  # final: mean of the last 2 = 0.7
+    nav_run(tmp_path, env, "matd3", 2, [0.0] * 8 + [0.4, 0.6])  # 0.5
+    nav_run(tmp_path, env, "matd3", 3, [0.0] * 8 + [0.2, 0.4])  # 0.3
+    run = report.load_runs([str(tmp_path)])[(env, "matd3")][0]
+    # the env's own "steps" (episode length) must not replace the env steps of the evaluations
+    np.testing.assert_array_equal(run["steps"], 1000 * np.arange(1, 11))
+    np.testing.assert_array_equal(run["episode_steps"], [100] * 10)
+    text = report_text(tmp_path)
+    section = text[text.index("## Episode metrics"):]
+    half = T975[2] * 0.2 / math.sqrt(3)
+    assert (f"| {env} | matd3 | 3 | 0.50 +- 0.20 | [{0.5 - half:.2f}, {0.5 + half:.2f}] | s1 0.70, s2 0.50, s3 0.30 "
+            "| 0.00 | 0.90 |") in section
+    assert "| final success_rate: mean +- std | 95% CI | per seed | random policy | scripted policy |" in section
+    assert f"| {env} | matd3 | 3 | 0.50 +- 0.20 |" in section[section.index("final collision_rate"):]
+    assert "final arrivals" in section and "final steps" not in section
+    for metric in report.EPISODE_METRICS:
+        with open(tmp_path / "rep" / f"curves_{metric}.png", "rb") as f:
+            assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+def test_no_episode_metrics_section_on_the_mpe_tasks(tmp_path):
+    flat_run(tmp_path, "simple_spread_v3", "matd3", 1, -50.0)
+    assert "## Episode metrics" not in report_text(tmp_path)

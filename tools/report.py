@@ -57,6 +57,9 @@ Wording: counts are singular or plural as they should be ("1 seed", "3 seeds", "
 Both return scales are reported; for `paper_return` the paper's own numbers (Tables 6-10, see
 PAPER_BEST) stand beside ours.
 
+Episode metrics (the robot tasks' success_rate, collision_rate, arrivals columns): the final value
+with its t-interval beside the reference policies of benchmarks/nav_reference.py, and curves.
+
 DDU, for runs whose mechanisms.csv has ddu/actor_interval: the share of the logged training steps at
 each interval 1-4 per seed (ddu_intervals.png and a table).
 
@@ -143,6 +146,18 @@ def paper_cell(metric, env, label):
     return None if found is None else f"{fmt(found)} (T7)"
 
 
+# The robot tasks' episode metrics (multi_robot_nav.py, eval.csv columns) and the reference policies
+# of benchmarks/nav_reference.py (`--episodes 200 --seed 0`, 3 robots, 24 beams, 200 steps; the README
+# table "Reference policies"), drawn beside the learned ones.
+EPISODE_METRICS = ("success_rate", "collision_rate", "arrivals")
+NAV_REFERENCES = {
+    "multi_robot_nav": {"random": {"success_rate": 0.0, "collision_rate": 1.0, "arrivals": 0.03},
+                        "scripted": {"success_rate": 1.0, "collision_rate": 0.0, "arrivals": 3.0}},
+    "multi_robot_nav_obstacles": {"random": {"success_rate": 0.0, "collision_rate": 1.0, "arrivals": 0.01},
+                                  "scripted": {"success_rate": 0.9, "collision_rate": 0.0, "arrivals": 2.86}},
+}
+
+
 PAPER_HEADER = {"final": "paper, mean +- std (Table 10)", "best smoothed": "paper (Tables 6, 8, 9)",
                 "last-20% std": "paper (Table 7)"}
 NAN_CI = (float("nan"), float("nan"))
@@ -173,6 +188,9 @@ def seed_number(name):
     return int(m.group(1)) if m else -1
 
 
+RUN_KEYS = ("seed", "steps", "mech", "dir", "command")  # load_runs' own keys; steps = global_step
+
+
 def load_runs(folders):
     """{(env_id, label): [{"seed": "seed1", "steps": array, "team_return": array, ..., "mech": rows}, ...]}
     of finished runs, in seed order."""
@@ -189,7 +207,9 @@ def load_runs(folders):
             run = {"seed": os.path.basename(run_dir), "steps": np.array([int(r["global_step"]) for r in rows])}
             for key in rows[0]:
                 if key != "global_step" and all(r[key] != "" for r in rows):
-                    run[key] = np.array([float(r[key]) for r in rows])
+                    # an env metric named like one of ours (the robot tasks' "steps") becomes episode_<name>
+                    name = f"episode_{key}" if key in RUN_KEYS else key
+                    run[name] = np.array([float(r[key]) for r in rows])
             mech = os.path.join(run_dir, "mechanisms.csv")
             run["mech"] = read_csv(mech) if os.path.exists(mech) else []
             run["dir"] = run_dir
@@ -545,8 +565,9 @@ def curve_band(data):
     return mean - half, mean + half
 
 
-def curve_figure(runs, scale, path):
-    """Learning curves per task; returns the seed counts drawn (empty: no figure)."""
+def curve_figure(runs, scale, path, references=None):
+    """Learning curves per task; returns the seed counts drawn (empty: no figure). references: {env: {name:
+    value}}, drawn as dashed horizontal lines."""
     envs = sorted({e for (e, _), seeds in runs.items() if any(scale in s for s in seeds)})
     if not envs:
         return []
@@ -563,6 +584,8 @@ def curve_figure(runs, scale, path):
             counts.append(len(seeds))
             if len(seeds) > 1:
                 ax.fill_between(steps, *curve_band(data), color=line.get_color(), alpha=0.2)
+        for k, (name, value) in enumerate(sorted((references or {}).get(env, {}).items())):
+            ax.axhline(value, color="gray", ls=("--", ":", "-.")[k % 3], lw=1, label=name)
         finish(ax, env, "env steps", scale)
     save(fig, path)
     return counts
@@ -599,6 +622,40 @@ def noise_figure(runs, path):
                "noise std (mean over seeds)")
     save(fig, path)
     return True
+
+
+# --- episode metrics (the robot tasks) -------------------------------------------------------
+
+def episode_metrics_report(runs, out):
+    """Per metric of EPISODE_METRICS that some run logs: the final value (mean of the last 20% of the
+    evaluations) per task and algorithm with its t-interval and per-seed values, the reference policies
+    beside it, and learning curves with the references as lines. [] when no run has them."""
+    lines = []
+    for metric in EPISODE_METRICS:
+        table = summarise(runs, metric)
+        if not table:
+            continue
+        if not lines:
+            lines = ["## Episode metrics", "",
+                     "Final value per run: the mean of its last 20% of evaluations (each evaluation is the mean "
+                     "over its episodes). Reference policies: benchmarks/nav_reference.py --episodes 200 --seed 0 "
+                     "(NAV_REFERENCES).", ""]
+        names = sorted({n for e, _ in table for n in NAV_REFERENCES.get(e, {})})
+        header = f"| task | algorithm | seeds | final {metric}: mean +- std | 95% CI | per seed |"
+        header += "".join(f" {n} policy |" for n in names)
+        lines += [header, "|" + "---|" * (header.count("|") - 1)]
+        for (env, label), m in sorted(table.items()):
+            f = m["final"]
+            spread = f"+- {fmt(f['std'])}" if len(f["values"]) > 1 else "(one seed)"
+            refs = NAV_REFERENCES.get(env, {})
+            lines.append(f"| {env} | {label} | {len(f['values'])} | {fmt(f['mean'])} {spread} | {fmt_ci(f['ci'])} | "
+                         f"{fmt_seeds(f['seeds'], f['values'])} |"
+                         + "".join(f" {fmt(refs[n][metric]) if n in refs else 'n/a'} |" for n in names))
+        lines += ["", interval_note([len(m["final"]["values"]) for m in table.values()]), ""]
+        refs = {env: {f"{n} policy": r[metric] for n, r in found.items()} for env, found in NAV_REFERENCES.items()}
+        counts = curve_figure(runs, metric, os.path.join(out, f"curves_{metric}.png"), refs)
+        lines += [f"![learning curves, {metric}](curves_{metric}.png)", "", curve_note(counts), ""]
+    return lines
 
 
 # --- DDU: the actor interval that Eq. 13 / Table 3 chose ---------------------------------------
@@ -1025,6 +1082,7 @@ def write_report(folders, out, baselines=BASELINES):
         if counts:
             lines += [f"![learning curves, {scale}](curves_{scale}.png)", "", curve_note(counts), ""]
     lines += across_tasks(runs)
+    lines += episode_metrics_report(runs, out)
     if noise_figure(runs, os.path.join(out, "aep_noise.png")):
         lines += ["## AEP noise", "", "![AEP noise std per agent](aep_noise.png)", ""]
     lines += ddu_report(runs, out)
