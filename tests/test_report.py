@@ -318,25 +318,50 @@ def test_no_hsp_section_without_hsp_data(tmp_path):
     assert "## HSP" not in text and not (tmp_path / "rep" / "hsp_diagnostics.png").exists()
 
 
-def test_paper_numbers_stand_beside_the_ablations(tmp_path):
-    env = "simple_speaker_listener_v4"
-    for label in ("matd3_aep", "maddpg_aep", "matd3_hsp", "matd3_ddu", "matd3_ahd"):
+# every paper cell by hand, from the text of Tables 6-10 (minus signs of Tables 6 and 10 restored)
+PAPER_CELLS = {
+    "simple_speaker_listener_v4": {"best": {"matd3_aep": "-10.37 (T6)", "maddpg_aep": "-11.78 (T6)",
+                                            "matd3_ddu": "-10.13 (T8)", "matd3_ahd": "-10.27 (T9)",
+                                            "matd3": "-10.03 (T9)", "maddpg": "-12.49 (T9)"},
+                                   "std": {"matd3_hsp": "4.06 (T7)", "matd3": "4.27 (T7)", "maddpg": "4.84 (T7)"},
+                                   "final": {"matd3_ahd": "-9.87 +- 1.15 (T10)", "matd3": "-9.32 +- 0.65 (T10)",
+                                             "maddpg": "-12.03 +- 1.57 (T10)"}},
+    "simple_spread_v3": {"best": {"matd3_aep": "-136.48 (T6)", "maddpg_aep": "-165.95 (T6)",
+                                  "matd3_ddu": "-137.00 (T8)", "matd3_ahd": "-132.79 (T9)",
+                                  "matd3": "-140.41 (T9)", "maddpg": "-177.94 (T9)"},
+                         "std": {"matd3_hsp": "13.78 (T7)", "matd3": "14.27 (T7)", "maddpg": "17.61 (T7)"},
+                         "final": {"matd3_ahd": "-82.33 +- 2.12 (T10)", "matd3": "-73.76 +- 2.97 (T10)",
+                                   "maddpg": "-85.32 +- 2.39 (T10)"}},
+    "simple_spread_multigoal": {"best": {"matd3_aep": "-73.57 (T6)", "maddpg_aep": "-95.21 (T6)",
+                                         "matd3_ddu": "-73.78 (T8)", "matd3_ahd": "-70.65 (T9)",
+                                         "matd3": "-76.08 (T9)", "maddpg": "-94.16 (T9)"},
+                                "std": {"matd3_hsp": "17.99 (T7)", "matd3": "19.33 (T7)", "maddpg": "19.25 (T7)"},
+                                "final": {"matd3_ahd": "-82.34 +- 2.12 (T10)", "matd3": "-73.76 +- 2.97 (T10)",
+                                          "maddpg": "-85.32 +- 2.39 (T10)"}},
+}
+LABELS = ("matd3_aep", "maddpg_aep", "matd3_hsp", "matd3_ddu", "matd3_ahd", "matd3", "maddpg", "matd3_hsp_beta1")
+
+
+def paper_table_rows(text, metric):
+    """{label: row} of the paper_return table of one metric."""
+    part = text[text.index(f"| {metric}: mean", text.index("## paper_return")):]
+    return part[: part.index("\n\n")].splitlines()
+
+
+@pytest.mark.parametrize("env", sorted(PAPER_CELLS))
+def test_paper_numbers_stand_beside_the_ablations(tmp_path, env):
+    for label in LABELS:  # matd3_hsp_beta1: a variant the paper has no number for
         fake_run(tmp_path, env, label, 1, [-20.0] * 10)
-    fake_run(tmp_path, env, "matd3_hsp_beta1", 1, [-20.0] * 10)  # a variant the paper has no number for
     text = report_text(tmp_path)
-    best = text[text.index("| best smoothed: mean", text.index("## paper_return")):]
-    best = best[: best.index("\n\n")]
-    assert "| paper (Tables 6, 8, 9) |" in best
-    rows = {line.split(" | ")[1]: line for line in best.splitlines()[2:]}
-    assert rows["matd3_aep"].endswith("| -10.37 (T6) |") and rows["maddpg_aep"].endswith("| -11.78 (T6) |")
-    assert rows["matd3_ddu"].endswith("| -10.13 (T8) |") and rows["matd3_ahd"].endswith("| -10.27 (T9) |")
-    assert rows["matd3_hsp"].endswith("| n/a |") and rows["matd3_hsp_beta1"].endswith("| n/a |")
-    std = text[text.index("| last-20% std: mean", text.index("## paper_return")):]
-    std = {line.split(" | ")[1]: line for line in std[: std.index("\n\n")].splitlines()[2:]}
-    assert std["matd3_hsp"].endswith("| 4.06 (T7) |") and std["matd3_aep"].endswith("| n/a |")
-    final = text[text.index("| final: mean", text.index("## paper_return")):]
-    assert "| paper, mean +- std (Table 10) |" in final.splitlines()[0]
-    assert "-9.87 +- 1.15 (T10) |" in final[: final.index("\n\n")]
+    for metric, key, header in (("best smoothed", "best", "paper (Tables 6, 8, 9)"),
+                                ("last-20% std", "std", "paper (Table 7)"),
+                                ("final", "final", "paper, mean +- std (Table 10)")):
+        lines = paper_table_rows(text, metric)
+        assert lines[0].endswith(f"| {header} |")
+        rows = {line.split(" | ")[1]: line for line in lines[2:]}
+        assert set(rows) == set(LABELS)
+        for label in LABELS:
+            assert rows[label].endswith(f"| {PAPER_CELLS[env][key].get(label, 'n/a')} |"), (metric, label)
     # team_return tables carry no paper column: the paper reports on its own scale only
     team = text[text.index("## team_return"):text.index("## paper_return")]
     assert "(T9)" not in team and "Table" not in team.split("\n\n")[1].splitlines()[0]
@@ -350,13 +375,15 @@ def test_ddu_interval_shares_by_hand(tmp_path):
     fake_run(tmp_path, env, "matd3_ddu", 2, [-50.0] * 5, mech=[(100, "ddu/actor_interval", 2.0)])
     fake_run(tmp_path, env, "matd3", 1, [-50.0] * 5)  # no DDU: no row
     runs = report.load_runs([str(tmp_path)])
-    np.testing.assert_allclose(report.ddu_shares(runs[(env, "matd3_ddu")][0]), [0.5, 0.25, 0.125, 0.125])
+    d = report.ddu_shares(runs[(env, "matd3_ddu")][0])
+    np.testing.assert_allclose(d["shares"], [0.5, 0.25, 0.125, 0.125])
+    assert d["other"] == 0 and d["mean"] == pytest.approx(15 / 8)
     assert report.ddu_shares(runs[(env, "matd3")][0]) is None
     text = report_text(tmp_path)
     section = text[text.index("## DDU: the actor interval"):]
     assert f"| {env} | matd3_ddu | seed1 | 50.0% | 25.0% | 12.5% | 12.5% | 1.88 |" in section
     assert f"| {env} | matd3_ddu | seed2 | 0.0% | 100.0% | 0.0% | 0.0% | 2.00 |" in section
-    assert "| matd3 |" not in section
+    assert "| matd3 |" not in section and "other" not in section
     with open(tmp_path / "rep" / "ddu_intervals.png", "rb") as f:
         assert f.read(8) == b"\x89PNG\r\n\x1a\n"
 
@@ -381,6 +408,14 @@ def test_baselines_flag_compares_with_any_label(tmp_path):
     row = next(line for line in text.splitlines() if line.startswith(f"| {env} | matd3_ahd_beta1 | +"))
     assert row.startswith(f"| {env} | matd3_ahd_beta1 | +{100 * 5 / 21:.1f}% ") and "| +5.00 " in row
     tool = os.path.join(ROOT, "tools", "report.py")
+    # the default baselines need not exist (empty cells); a named one must
+    ok = subprocess.run([sys.executable, tool, str(tmp_path), "--out", str(tmp_path / "r")], capture_output=True, text=True)
+    assert ok.returncode == 0, ok.stderr
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    none = subprocess.run([sys.executable, tool, str(empty), "--out", str(tmp_path / "r"), "--baselines", "matd3"],
+                          capture_output=True, text=True)
+    assert none.returncode != 0 and "no finished runs (DONE)" in none.stderr
     bad = subprocess.run([sys.executable, tool, str(tmp_path), "--out", str(tmp_path / "r"), "--baselines", "nope"],
                          capture_output=True, text=True)
     assert bad.returncode != 0 and bad.stderr.strip().splitlines() == [
@@ -414,8 +449,11 @@ def test_episode_metrics_beside_the_reference_policies(tmp_path):
     assert (f"| {env} | matd3 | 3 | 0.50 +- 0.20 | [{0.5 - half:.2f}, {0.5 + half:.2f}] | s1 0.70, s2 0.50, s3 0.30 "
             "| 0.00 | 0.90 |") in section
     assert "| final success_rate: mean +- std | 95% CI | per seed | random policy | scripted policy |" in section
-    assert f"| {env} | matd3 | 3 | 0.50 +- 0.20 |" in section[section.index("final collision_rate"):]
-    assert "final arrivals" in section and "final steps" not in section
+    collision = section[section.index("final collision_rate"):]
+    assert f"| {env} | matd3 | 3 | 0.50 +- 0.20 | [{0.5 - half:.2f}, {0.5 + half:.2f}] | s1 0.30, s2 0.50, s3 0.70 | 1.00 | 0.00 |" in collision
+    arrivals = section[section.index("final arrivals"):]
+    assert f"| {env} | matd3 | 3 | 1.50 +- 0.60 | [{1.5 - 3 * half:.2f}, {1.5 + 3 * half:.2f}] | s1 2.10, s2 1.50, s3 0.90 | 0.01 | 2.86 |" in arrivals
+    assert "final steps" not in section and "final episode_steps" not in section
     for metric in report.EPISODE_METRICS:
         with open(tmp_path / "rep" / f"curves_{metric}.png", "rb") as f:
             assert f.read(8) == b"\x89PNG\r\n\x1a\n"
@@ -424,3 +462,11 @@ def test_episode_metrics_beside_the_reference_policies(tmp_path):
 def test_no_episode_metrics_section_on_the_mpe_tasks(tmp_path):
     flat_run(tmp_path, "simple_spread_v3", "matd3", 1, -50.0)
     assert "## Episode metrics" not in report_text(tmp_path)
+
+
+def test_ddu_interval_outside_table_3_gets_its_own_column(tmp_path):
+    mech = [(100 * (k + 1), "ddu/actor_interval", v) for k, v in enumerate([1, 6, 6, 2])]
+    fake_run(tmp_path, "simple_spread_v3", "matd3_ddu", 1, [-50.0] * 5, mech=mech)
+    section = report_text(tmp_path).split("## DDU: the actor interval")[1]
+    assert "| I = 4 | other | mean I |" in section
+    assert "| seed1 | 25.0% | 25.0% | 0.0% | 0.0% | 50.0% | 3.75 |" in section

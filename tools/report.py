@@ -1,6 +1,7 @@
 """A markdown report with figures from one or more sweep folders (see tools/sweep.py).
 
     python tools/report.py results/paper_first --out results/paper_first/report
+    python tools/report.py results/hsp_remedies_ahd results/paper_first --out DIR --baselines matd3 matd3_ahd
 
 Reads every finished run (`DONE`) under the folders: `<env_id>/<label>/seed<k>/runs/*/eval.csv`
 (and `mechanisms.csv` for the AEP noise). Per run, three numbers:
@@ -20,7 +21,7 @@ behind every interval is written under its table:
   used only where a group has at least BOOTSTRAP_MIN_RUNS = 10 runs (scipy.stats.bootstrap,
   percentile, 10,000 resamples). One seed: no std and no interval ("n/a"). Every table shows the
   per-seed values beside the mean, so that a reader can judge 3 numbers without an interval model.
-- Relative improvement over MATD3 / MADDPG keeps the paper's formula on final performance,
+- Relative improvement over the baselines (--baselines, default MATD3 and MADDPG) keeps the paper's formula on final performance,
   100 * (mean A - mean B) / |mean B|. Its interval is the Welch t-interval of mean A - mean B
   (Welch-Satterthwaite degrees of freedom) divided by |mean B|. That ignores the uncertainty of
   mean B in the denominator: it is the exact interval of the difference, expressed in units of
@@ -58,7 +59,7 @@ Both return scales are reported; for `paper_return` the paper's own numbers (Tab
 PAPER_BEST) stand beside ours.
 
 Episode metrics (the robot tasks' success_rate, collision_rate, arrivals columns): the final value
-with its t-interval beside the reference policies of benchmarks/nav_reference.py, and curves.
+with its interval (as for the returns) beside the reference policies of benchmarks/nav_reference.py, and curves.
 
 DDU, for runs whose mechanisms.csv has ddu/actor_interval: the share of the logged training steps at
 each interval 1-4 per seed (ddu_intervals.png and a table).
@@ -452,8 +453,11 @@ def metric_table(table, name, scale):
             lines[-1] += f" {paper_cell(name, env, label) or 'n/a'} |"
     lines += ["", interval_note([len(m[name]["values"]) for m in table.values()]), ""]
     if paper:
-        lines += ["Paper: Wang et al. 2025 (10 seeds, 5e5 steps), minus signs of Tables 6 and 10 restored; "
-                  "T6/T8/T9/T7/T10 name the table. A row is comparable to the paper only at 5e5 steps.", ""]
+        lines += ["Paper: Wang et al. 2025 (5e5 steps; its curves are over 10 seeds, its tables do not say), minus "
+                  "signs of Tables 6 and 10 restored; T6/T7/T8/T9/T10 name the table. A row is comparable to the "
+                  "paper only at 5e5 steps, and only approximately: Tables 6-8 average over or after 'the last "
+                  "10,000 episodes' (half of a 5e5-step run at 25 steps per episode), our columns over the last 20% "
+                  "(final, std) or the best 10 evaluations (best smoothed); docs/reading.md section 13.", ""]
     return lines
 
 
@@ -664,13 +668,15 @@ DDU_INTERVALS = (1, 2, 3, 4)  # Table 3's range of the actor / target update int
 
 
 def ddu_shares(run):
-    """Share of the logged training steps (one log per 100) at each interval of DDU_INTERVALS, or None
-    for a run without ddu/actor_interval."""
+    """{"shares": share of the logged training steps (one log per 100) at each interval of DDU_INTERVALS,
+    "other": the share at any other value (0 while ddu_rule keeps Table 3's range), "mean": the mean
+    interval}, or None for a run without ddu/actor_interval."""
     values = [int(round(float(r["value"]))) for r in run["mech"] if r["tag"] == "ddu/actor_interval"]
     if not values:
         return None
     values = np.array(values)
-    return np.array([np.mean(values == i) for i in DDU_INTERVALS])
+    shares = np.array([np.mean(values == i) for i in DDU_INTERVALS])
+    return {"shares": shares, "other": float(1 - shares.sum()), "mean": float(values.mean())}
 
 
 def ddu_report(runs, out):
@@ -689,7 +695,7 @@ def ddu_report(runs, out):
     for ax in axes.flat[len(found):]:
         ax.set_visible(False)
     for ax, ((env, label), per_seed) in zip(axes.flat, found.items()):
-        shares = np.array([sh for _, sh in per_seed])
+        shares = np.array([d["shares"] for _, d in per_seed])
         ax.bar(DDU_INTERVALS, shares.mean(0), color="tab:blue", alpha=0.6, label="mean over seeds")
         for k, sh in enumerate(shares):
             ax.plot(DDU_INTERVALS, sh, "o", color="black", ms=3, label="one seed" if k == 0 else None)
@@ -697,13 +703,15 @@ def ddu_report(runs, out):
         finish(ax, f"{env} / {label}: DDU interval ({plural(len(per_seed), 'seed')})", "actor interval I_t",
                "share of training steps")
     save(fig, os.path.join(out, "ddu_intervals.png"))
-    header = "| task | algorithm | seed | " + " | ".join(f"I = {i}" for i in DDU_INTERVALS) + " | mean I |"
+    other = any(d["other"] > 0 for per_seed in found.values() for _, d in per_seed)  # outside Table 3's range
+    header = ("| task | algorithm | seed | " + " | ".join(f"I = {i}" for i in DDU_INTERVALS)
+              + (" | other" if other else "") + " | mean I |")
     lines = ["## DDU: the actor interval", "", "![DDU interval histogram](ddu_intervals.png)", "", header,
              "|" + "---|" * (header.count("|") - 1)]
     for (env, label), per_seed in found.items():
-        for seed, sh in per_seed:
-            cells = " | ".join(f"{100 * x:.1f}%" for x in sh)
-            lines.append(f"| {env} | {label} | {seed} | {cells} | {float(np.dot(DDU_INTERVALS, sh)):.2f} |")
+        for seed, d in per_seed:
+            cells = [f"{100 * x:.1f}%" for x in d["shares"]] + ([f"{100 * d['other']:.1f}%"] if other else [])
+            lines.append(f"| {env} | {label} | {seed} | {' | '.join(cells)} | {d['mean']:.2f} |")
     lines += ["", "Share of the logged training steps (ddu/actor_interval, one log per 100 training steps, so "
               "the share of training time after learning starts) at each interval; MATD3's fixed interval is 2.", ""]
     return lines
@@ -1059,8 +1067,8 @@ def hsp_report(runs, out):
     return hsp_section(hsp, figures)
 
 
-def write_report(folders, out, baselines=BASELINES):
-    runs = load_runs(folders)
+def write_report(folders, out, baselines=BASELINES, runs=None):
+    runs = load_runs(folders) if runs is None else runs
     if not runs:
         sys.exit(f"error: no finished runs (DONE) under {', '.join(folders)}")
     os.makedirs(out, exist_ok=True)
@@ -1096,14 +1104,15 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("folders", nargs="+", help="sweep output folders")
     parser.add_argument("--out", required=True, help="folder for report.md and the figures")
-    parser.add_argument("--baselines", nargs="+", default=list(BASELINES), metavar="LABEL",
+    parser.add_argument("--baselines", nargs="+", default=None, metavar="LABEL",
                         help=f"labels every algorithm is compared with (default: {' '.join(BASELINES)})")
     cli = parser.parse_args()
     for folder in cli.folders:
         if not os.path.isdir(folder):
             sys.exit(f"error: {folder} is not a folder")
     runs = load_runs(cli.folders)
-    missing = [b for b in cli.baselines if not any(label == b for _, label in runs)]
-    if missing:
-        sys.exit(f"error: --baselines: no finished runs labelled {', '.join(missing)} under {', '.join(cli.folders)}")
-    print(f"wrote {write_report(cli.folders, cli.out, tuple(cli.baselines))}")
+    if runs and cli.baselines:  # named by the user: each must exist (the default may be absent: empty cells)
+        missing = [b for b in cli.baselines if not any(label == b for _, label in runs)]
+        if missing:
+            sys.exit(f"error: --baselines: no finished runs labelled {', '.join(missing)} under {', '.join(cli.folders)}")
+    print(f"wrote {write_report(cli.folders, cli.out, tuple(cli.baselines or BASELINES), runs)}")
