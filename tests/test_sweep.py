@@ -144,3 +144,31 @@ def test_bad_sweep_flags(tmp_path):
     for argv, expected in ((["--workers", "0"], "--workers"), (["--checkpoint-every", "0"], "--checkpoint-every")):
         with pytest.raises(SystemExit, match=expected):
             sweep.main([path, *argv])
+
+
+# import a script as a module (not __main__) and parse a command line with its own parse_args
+PARSE_ONLY = """import importlib.util, sys
+spec = importlib.util.spec_from_file_location("script_under_test", sys.argv[1])
+module = importlib.util.module_from_spec(spec)
+sys.modules["script_under_test"] = module
+spec.loader.exec_module(module)
+module.parse_args(sys.argv[2:])
+"""
+
+
+@pytest.mark.parametrize("path", sorted(glob.glob(os.path.join(ROOT, "sweeps", "*.json"))), ids=os.path.basename)
+def test_committed_sweep_files_are_valid(path, tmp_path):
+    """Every sweep file in sweeps/ names existing scripts and flags the scripts accept (a dry run parses them)."""
+    sweep_def = json.load(open(path))
+    assert sweep_def["out"].startswith("results/")
+    done = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "sweep.py"), path, "--dry-run",
+                           "--out", str(tmp_path / "out"), "--scratch", str(tmp_path / "scratch")],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    n = len(sweep_def["algorithms"]) * len(sweep_def["env_ids"]) * len(sweep_def["seeds"])
+    assert done.stdout.startswith(f"{n} runs in ")
+    for cmd in sweep_def["algorithms"].values():  # the flags themselves: each script's parser takes them
+        script = os.path.join(ROOT, cmd[0])
+        check = subprocess.run([sys.executable, "-c", PARSE_ONLY, script, *cmd[1:], *sweep_def["flags"]],
+                               capture_output=True, text=True, timeout=120)
+        assert check.returncode == 0, (cmd, check.stderr)
