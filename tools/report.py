@@ -21,7 +21,8 @@ behind every interval is written under its table:
   used only where a group has at least BOOTSTRAP_MIN_RUNS = 10 runs (scipy.stats.bootstrap,
   percentile, 10,000 resamples). One seed: no std and no interval ("n/a"). Every table shows the
   per-seed values beside the mean, so that a reader can judge 3 numbers without an interval model.
-- Relative improvement over the baselines (--baselines, default MATD3 and MADDPG) keeps the paper's formula on final performance,
+- Relative improvement over the baselines (--baselines, default MATD3 and MADDPG) keeps the paper's
+  formula on final performance,
   100 * (mean A - mean B) / |mean B|. Its interval is the Welch t-interval of mean A - mean B
   (Welch-Satterthwaite degrees of freedom) divided by |mean B|. That ignores the uncertainty of
   mean B in the denominator: it is the exact interval of the difference, expressed in units of
@@ -59,7 +60,8 @@ Both return scales are reported; for `paper_return` the paper's own numbers (Tab
 PAPER_BEST) stand beside ours.
 
 Episode metrics (the robot tasks' success_rate, collision_rate, arrivals columns): the final value
-with its interval (as for the returns) beside the reference policies of benchmarks/nav_reference.py, and curves.
+with its interval (as for the returns) beside the reference policies of benchmarks/nav_reference.py,
+and curves.
 
 DDU, for runs whose mechanisms.csv has ddu/actor_interval: the share of the logged training steps at
 each interval 1-4 per seed (ddu_intervals.png and a table).
@@ -147,6 +149,10 @@ def paper_cell(metric, env, label):
     return None if found is None else f"{fmt(found)} (T7)"
 
 
+PAPER_HEADER = {"final": "paper, mean +- std (Table 10)", "best smoothed": "paper (Tables 6, 8, 9)",
+                "last-20% std": "paper (Table 7)"}
+
+
 # The robot tasks' episode metrics (multi_robot_nav.py, eval.csv columns) and the reference policies
 # of benchmarks/nav_reference.py (`--episodes 200 --seed 0`, 3 robots, 24 beams, 200 steps; the README
 # table "Reference policies"), drawn beside the learned ones.
@@ -159,8 +165,6 @@ NAV_REFERENCES = {
 }
 
 
-PAPER_HEADER = {"final": "paper, mean +- std (Table 10)", "best smoothed": "paper (Tables 6, 8, 9)",
-                "last-20% std": "paper (Table 7)"}
 NAN_CI = (float("nan"), float("nan"))
 
 
@@ -438,6 +442,12 @@ def difference_note(methods):
     return "Intervals: " + "; ".join(parts) + "." if parts else ""
 
 
+def stat_cells(s):
+    """The cells seeds | mean +- std | CI | per seed of one summarised metric (summarise)."""
+    spread = f"+- {fmt(s['std'])}" if len(s["values"]) > 1 else "(one seed)"
+    return f"{len(s['values'])} | {fmt(s['mean'])} {spread} | {fmt_ci(s['ci'])} | {fmt_seeds(s['seeds'], s['values'])}"
+
+
 def metric_table(table, name, scale):
     paper = scale == "paper_return"
     header = f"| task | algorithm | seeds | {name}: mean +- std | 95% CI | per seed |"
@@ -445,10 +455,7 @@ def metric_table(table, name, scale):
         header += f" {PAPER_HEADER[name]} |"
     lines = [header, "|" + "---|" * (header.count("|") - 1)]
     for (env, label), m in sorted(table.items()):
-        s = m[name]
-        spread = f"+- {fmt(s['std'])}" if len(s["values"]) > 1 else "(one seed)"
-        lines.append(f"| {env} | {label} | {len(s['values'])} | {fmt(s['mean'])} {spread} | {fmt_ci(s['ci'])} | "
-                     f"{fmt_seeds(s['seeds'], s['values'])} |")
+        lines.append(f"| {env} | {label} | {stat_cells(m[name])} |")
         if paper:
             lines[-1] += f" {paper_cell(name, env, label) or 'n/a'} |"
     lines += ["", interval_note([len(m[name]["values"]) for m in table.values()]), ""]
@@ -632,7 +639,7 @@ def noise_figure(runs, path):
 
 def episode_metrics_report(runs, out):
     """Per metric of EPISODE_METRICS that some run logs: the final value (mean of the last 20% of the
-    evaluations) per task and algorithm with its t-interval and per-seed values, the reference policies
+    evaluations) per task and algorithm with its interval and per-seed values, the reference policies
     beside it, and learning curves with the references as lines. [] when no run has them."""
     lines = []
     for metric in EPISODE_METRICS:
@@ -649,11 +656,8 @@ def episode_metrics_report(runs, out):
         header += "".join(f" {n} policy |" for n in names)
         lines += [header, "|" + "---|" * (header.count("|") - 1)]
         for (env, label), m in sorted(table.items()):
-            f = m["final"]
-            spread = f"+- {fmt(f['std'])}" if len(f["values"]) > 1 else "(one seed)"
             refs = NAV_REFERENCES.get(env, {})
-            lines.append(f"| {env} | {label} | {len(f['values'])} | {fmt(f['mean'])} {spread} | {fmt_ci(f['ci'])} | "
-                         f"{fmt_seeds(f['seeds'], f['values'])} |"
+            lines.append(f"| {env} | {label} | {stat_cells(m['final'])} |"
                          + "".join(f" {fmt(refs[n][metric]) if n in refs else 'n/a'} |" for n in names))
         lines += ["", interval_note([len(m["final"]["values"]) for m in table.values()]), ""]
         refs = {env: {f"{n} policy": r[metric] for n, r in found.items()} for env, found in NAV_REFERENCES.items()}
