@@ -129,7 +129,14 @@ def test_raised_budget_extends_finished_runs(tmp_path, capsys):
     assert sweep.main([path, *scratch]) == 0
     extended = eval_csv(seed1)
     assert extended.startswith(short) and (seed1 / "DONE").read_text().endswith("450 steps\n")
+    flags = json.loads((seed1 / "flags.json").read_text())  # the published command states the budget it reached
+    command = flags["command"]
+    assert command[command.index("--total-timesteps") + 1] == "450"
+    assert flags["extended"] == [{"from_total": 300, "to_total": 450, "at_step": 300}]
     fresh = write_sweep(tmp_path / "fresh.json", tmp_path / "fresh", [1], longer)
+    capsys.readouterr()
+    assert sweep.main([fresh, "--scratch", str(tmp_path / "s2"), "--dry-run"]) == 0
+    assert "ETA unknown" not in capsys.readouterr().out  # a new out folder borrows the speed of its sibling's runs
     assert sweep.main([fresh, "--scratch", str(tmp_path / "s2")]) == 0
     assert extended == eval_csv(tmp_path / "fresh" / ENV / "matd3" / "seed1")
     # a sweep file with other flags for the same out folder never overwrites what is finished

@@ -251,6 +251,17 @@ def measured_rate(out_dirs):
     return {k: sum(v) / len(v) for k, v in rates.items()}
 
 
+def known_rates(out):
+    """measured_rate of `out`, and for (env id, label) pairs without a finished run there, of its sibling folders
+    (a new stage-2 folder borrows stage 1's speed; a rate is per env step, so the budget does not matter)."""
+    rates = {}
+    for sibling in sorted(glob.glob(os.path.join(os.path.dirname(out), "*"))):
+        if os.path.isdir(sibling) and os.path.abspath(sibling) != os.path.abspath(out):
+            rates.update(measured_rate(sibling))
+    rates.update(measured_rate(out))
+    return rates
+
+
 def eta_text(runs_left, rates, workers):
     """Total ETA of the runs left (with the steps each still needs) from the measured steps/s."""
     if not runs_left:
@@ -297,6 +308,7 @@ def start(run, checkpoint_every):
     if ckpt:
         cmd = [sys.executable, os.path.join(ROOT, run.script), "--resume", ckpt, "--env-id", run.env_id,
                "--threads", "1", "--total-timesteps", str(run.total)]
+        record_budget(run.work_dir, run.total, step)
     else:  # nothing to resume: from step 0
         for entry in os.listdir(run.work_dir):
             if entry != ".lock":
@@ -312,6 +324,26 @@ def start(run, checkpoint_every):
     # a session of its own: a Ctrl-C in the terminal reaches the sweep only, which forwards one signal
     run.proc = subprocess.Popen(cmd, cwd=run.work_dir, stdout=run.log, stderr=subprocess.STDOUT, start_new_session=True)
     return run.proc
+
+
+def record_budget(work_dir, total, step):
+    """An extended run's flags.json: its command gets the new budget, and "extended" says from what, at which step."""
+    path = os.path.join(work_dir, "flags.json")
+    try:
+        with open(path) as f:
+            flags = json.load(f)
+        command = flags["command"]
+        i = command.index("--total-timesteps")
+        old = int(command[i + 1])
+    except (OSError, ValueError, KeyError, IndexError):
+        return
+    if old == total:
+        return
+    command[i + 1] = str(total)
+    flags.setdefault("extended", []).append({"from_total": old, "to_total": total, "at_step": step})
+    with open(path + ".tmp", "w") as f:
+        json.dump(flags, f, indent=1)
+    os.replace(path + ".tmp", path)
 
 
 def finish(run):
@@ -399,7 +431,7 @@ def main(argv=None):
                  f"budget {beyond[0].total}; pass another --scratch (nothing was changed)")
     if cli.backend == "slurm":
         return slurm_submit(cli, sweep, runs, todo, out, scratch)
-    rates = measured_rate(out)
+    rates = known_rates(out)
     print(f"{len(runs)} runs in {out}: {len(runs) - len(todo)} finished, 0 running, {len(todo)} to run; "
           f"{eta_text([(r, r.total - r.start_step) for r in todo], rates, cli.workers)} with {cli.workers} worker(s)",
           flush=True)
@@ -444,8 +476,9 @@ def run_all(runs, todo, out, rates, cli):
             done += state == "done"
             if state == "failed":
                 failed.append(run)
-            rates = measured_rate(out) or rates
-            left = [(r, r.total - r.start_step) for r in queue] + [(r, r.total - r.start_step) for r in running]
+            rates = known_rates(out) or rates
+            left = [(r, r.total - r.start_step) for r in queue] + \
+                [(r, r.total - max(r.start_step, last_step(r.work_dir))) for r in running]
             what = {"done": "done", "stopped": "stopped (checkpoint kept)",
                     "failed": f"FAILED (exit {run.proc.returncode}, see {run.work_dir}/stdout.log)"}[state]
             print(f"{run.name} {what} in {(time.time() - run.started) / 60:.1f} min; {done} done, {len(running)} running, "
