@@ -464,7 +464,9 @@ def metric_table(table, name, scale):
                   "signs of Tables 6 and 10 restored; T6/T7/T8/T9/T10 name the table. A row is comparable to the "
                   "paper only at 5e5 steps, and only approximately: Tables 6-8 average over or after 'the last "
                   "10,000 episodes' (half of a 5e5-step run at 25 steps per episode), our columns over the last 20% "
-                  "(final, std) or the best 10 evaluations (best smoothed); docs/reading.md section 13.", ""]
+                  "(final, std) or the best 10 evaluations (best smoothed). Table 10's +- is a spread over its last "
+                  "1e5 steps (over time, as we read it), ours over seeds: the last-20% std table is the one to "
+                  "hold beside it; docs/reading.md section 13.", ""]
     return lines
 
 
