@@ -44,7 +44,7 @@ from torch.utils.tensorboard import SummaryWriter
 @dataclass
 class Args:
     # The task and MATD3 (docs/reading.md sections 1-3; the paper's Table 5)
-    env_id: str = "simple_spread_v3"  # the id of the environment (an mpe2 task or `simple_spread_multigoal`)
+    env_id: str = "simple_spread_v3"  # an mpe2 task, `simple_spread_multigoal` or `multi_robot_nav[_obstacles]`
     total_timesteps: int = 500_000  # total env steps (one step = all agents act once)
     seed: int = 1  # seed of the experiment
     buffer_size: int = 1_000_000  # the replay memory buffer size
@@ -583,7 +583,9 @@ def make_env(env_id: str, render_mode=None):
         name, kwargs = EXTRA_ENVS[env_id]
         try:
             module = importlib.import_module(name)
-        except ModuleNotFoundError:
+        except ModuleNotFoundError as missing:
+            if missing.name != name:  # the module is there but lacks one of its own imports: say which
+                raise
             sys.exit(f"error: --env-id {env_id} needs {name}.py next to this script")
         return module.parallel_env(continuous_actions=True, render_mode=render_mode, **kwargs)
     module = importlib.import_module(f"mpe2.{env_id}")
@@ -708,6 +710,8 @@ def evaluate(actor, spec: EnvSpec, env, env_id: str, episodes: int, device, fram
             obs, rew, _, _, infos = env.step(spec.env_actions(actions.cpu().numpy()))
             ret += [rew[a] for a in spec.agents]
             steps += 1
+        if recording:
+            frames.append(env.render())  # the state after the last step: the arrival, capture or crash
         team.append(ret.sum())
         per_agent.append(ret)
         metrics.append(episode_metrics(infos, spec.agents[0]))
@@ -729,15 +733,18 @@ def evaluate_saved(args, spec: EnvSpec, eval_env, device):
     result = evaluate(actor, spec, eval_env, args.env_id, args.eval_episodes, device, frames, args.eval_episodes)
     print(f"{args.eval_episodes} episodes of {args.load}: " + ", ".join(f"{k}={v:.3f}" for k, v in result.items()))
     if frames:
-        write_gif(os.path.join(os.path.dirname(os.path.abspath(args.load)), "videos", "eval.gif"), frames)
+        write_gif(os.path.join(os.path.dirname(os.path.abspath(args.load)), "videos", "eval.gif"), frames,
+                  eval_env.metadata)
 
 
-def write_gif(path: str, frames):
+def write_gif(path: str, frames, metadata: dict):
+    """One frame per env step, shown for the env's own step time (its metadata's render_fps; mpe2: 10)."""
     from PIL import Image  # pillow comes with tensorboard
 
     os.makedirs(os.path.dirname(path), exist_ok=True)
     images = [Image.fromarray(f) for f in frames]
-    images[0].save(path, save_all=True, append_images=images[1:], duration=100, loop=0)
+    frame_ms = 1000 / metadata.get("render_fps", 10)
+    images[0].save(path, save_all=True, append_images=images[1:], duration=frame_ms, loop=0)
     print(f"video written to {path}")
 
 
@@ -885,7 +892,7 @@ class Run:
         frames = [] if args.capture_video and last else None
         result = evaluate(self.actor, self.spec, self.eval_env, args.env_id, args.eval_episodes, self.device, frames, 1)
         if frames:
-            write_gif(f"{self.dir}/videos/step{step}.gif", frames)
+            write_gif(f"{self.dir}/videos/step{step}.gif", frames, self.eval_env.metadata)
         for k, v in result.items():
             self.writer.add_scalar(f"eval/{k}", v, step)
         self.eval_log.write(step, result)

@@ -38,6 +38,8 @@ def measure(map_name, steps, robots, beams, seed=0):
     return step_time / steps, reset_time / max(resets, 1), resets
 
 
+TARGET_S = 0.3e-3  # issue 13: an env step of 3 robots x 24 beams well under a training update
+
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=20000)
@@ -49,4 +51,8 @@ if __name__ == "__main__":
     print(f"multi_robot_nav, {cli.robots} robots x {cli.beams} beams, {cli.steps} random-action steps per map")
     for map_name in nav.MAP_NAMES:
         step_s, reset_s, resets = measure(map_name, cli.steps, cli.robots, cli.beams)
-        print(f"{map_name:9s} step {step_s * 1e3:.3f} ms   reset {reset_s * 1e3:.3f} ms ({resets} resets)")
+        verdict = "under" if step_s < TARGET_S else "OVER"
+        print(f"{map_name:9s} step {step_s * 1e3:.3f} ms ({verdict} the {TARGET_S * 1e3:.1f} ms target)   "
+              f"reset {reset_s * 1e3:.3f} ms ({resets} resets)")
+    print("for scale: a training step of matd3.py on simple_spread_v3 takes about 14 ms on this project's VM "
+          "(73.7 env steps/s, README 'Speed')")

@@ -394,8 +394,13 @@ def test_scripts_train_on_both_maps(script, env_id, tmp_path):
 
 def test_capture_video_on_the_obstacle_map(tmp_path):
     from PIL import Image
-    from helpers import TINY, run_dir, run_script
+    from helpers import TINY, read_eval, run_dir, run_script
 
     run_script("matd3.py", ["--env-id", "multi_robot_nav_obstacles", "--capture-video", *TINY], tmp_path)
+    last = read_eval(run_dir(tmp_path))[-1]  # one evaluation episode: its steps are the GIF's
     with Image.open(os.path.join(run_dir(tmp_path), "videos", "step300.gif")) as im:
-        assert im.format == "GIF" and im.n_frames >= 2 and im.size[0] >= 200
+        assert im.format == "GIF" and im.size[0] >= 200
+        # every state from the reset to the one after the last step (the arrival or the crash is shown) ...
+        assert im.n_frames == int(float(last["steps"])) + 1
+        # ... at the env's own pace: one frame per 0.25 s control period
+        assert im.info["duration"] == 1000 / nav.parallel_env().metadata["render_fps"] == 250

@@ -116,6 +116,30 @@ def test_scripts_train_on_multigoal(script, tmp_path):
     assert "charts/captures" in scalars and "eval/captures" in scalars
 
 
+@pytest.mark.parametrize("script", ["maddpg.py", "matd3.py", "matd3_ahd.py"])
+def test_script_copied_alone_trains_an_mpe2_task(script, tmp_path):
+    """The scripts are copied out one by one: alone in an empty folder each still trains the mpe2 tasks, and the
+    extra tasks that need a module next to it say so in one line."""
+    shutil.copy(os.path.join(ROOT, script), tmp_path / script)
+    out = subprocess.run([sys.executable, script, "--env-id", "simple_speaker_listener_v4", *TINY], cwd=tmp_path,
+                         capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert len(read_eval(run_dir(tmp_path))) == 2  # evaluations at steps 150 and 300
+    for env_id, module in (("multi_robot_nav_obstacles", "multi_robot_nav"), ("simple_spread_multigoal", "simple_spread_multigoal")):
+        out = subprocess.run([sys.executable, script, "--env-id", env_id], cwd=tmp_path, capture_output=True, text=True)
+        assert out.returncode != 0 and "Traceback" not in out.stderr
+        assert out.stderr.strip().splitlines()[-1] == f"error: --env-id {env_id} needs {module}.py next to this script"
+
+
+def test_env_module_with_a_missing_import_names_it(tmp_path):
+    """A module that is there but lacks a dependency is not reported as missing itself."""
+    shutil.copy(os.path.join(ROOT, "matd3.py"), tmp_path / "matd3.py")
+    (tmp_path / "multi_robot_nav.py").write_text("import not_a_module_xyz\n")
+    out = subprocess.run([sys.executable, "matd3.py", "--env-id", "multi_robot_nav"], cwd=tmp_path,
+                         capture_output=True, text=True)
+    assert out.returncode != 0 and "not_a_module_xyz" in out.stderr and "next to this script" not in out.stderr
+
+
 def test_script_alone_without_the_module_says_so(tmp_path):
     shutil.copy(os.path.join(ROOT, "matd3.py"), tmp_path / "matd3.py")
     out = subprocess.run([sys.executable, "matd3.py", "--env-id", "simple_spread_multigoal"], cwd=tmp_path,

@@ -470,3 +470,16 @@ def test_ddu_interval_outside_table_3_gets_its_own_column(tmp_path):
     section = report_text(tmp_path).split("## DDU: the actor interval")[1]
     assert "| I = 4 | other | mean I |" in section
     assert "| seed1 | 25.0% | 25.0% | 0.0% | 0.0% | 50.0% | 3.75 |" in section
+
+
+def test_nav_references_are_the_readme_table():
+    """The reference lines drawn beside the robot runs are the README's measured table, not a drifted copy."""
+    rows = {}
+    names = {"empty": "multi_robot_nav", "obstacles": "multi_robot_nav_obstacles"}
+    with open(os.path.join(ROOT, "README.md")) as f:
+        for line in f:
+            cells = [c.strip() for c in line.strip().strip("|").split("|")]
+            if len(cells) == 6 and cells[0] in names and cells[2][:1].isdigit():
+                policy = "random" if cells[1].startswith("uniform random") else "scripted"
+                rows.setdefault(names[cells[0]], {})[policy] = dict(zip(report.EPISODE_METRICS, map(float, cells[2:5])))
+    assert rows == report.NAV_REFERENCES

@@ -74,7 +74,7 @@ def test_capture_video_writes_gifs(tmp_path):
     model = os.path.join(run, "matd3.cleanrl_model")
     run_script("matd3.py", ["--env-id", "simple_speaker_listener_v4", "--eval-only", "--load", model,
                             "--eval-episodes", "2", "--capture-video"], tmp_path)
-    for path, frames in ((gif, 25), (os.path.join(run, "videos", "eval.gif"), 50)):
+    for path, frames in ((gif, 26), (os.path.join(run, "videos", "eval.gif"), 52)):  # 25 steps + the end, per episode
         with Image.open(path) as im:
             assert im.format == "GIF" and im.n_frames == frames and im.size[0] > 100
 
