@@ -53,7 +53,8 @@ reproduces README / benchmarks/multigoal_reference.py, -76.99). Best = for
 simple_speaker_listener_v4 and simple_spread_v3 the best final mean over seeds among the
 algorithms of the first full reproduction (MATD3 in results/paper_first, 3 seeds, frozen here so
 that the scale does not move as runs are added; later runs may score above 1), for
-simple_spread_multigoal, which has no learned runs yet, the README's scripted policy (-38.68).
+simple_spread_multigoal, whose learned runs came after the reference was fixed, the README's scripted
+policy (-38.68). At 5e5 steps scores above 1 are expected: the scale is fixed, not re-fitted to each stage.
 
 Wording: counts are singular or plural as they should be ("1 seed", "3 seeds", "1 task").
 Both return scales are reported; for `paper_return` the paper's own numbers (Tables 6-10, see
