@@ -733,8 +733,8 @@ def evaluate_saved(args, spec: EnvSpec, eval_env, device):
     result = evaluate(actor, spec, eval_env, args.env_id, args.eval_episodes, device, frames, args.eval_episodes)
     print(f"{args.eval_episodes} episodes of {args.load}: " + ", ".join(f"{k}={v:.3f}" for k, v in result.items()))
     if frames:
-        write_gif(os.path.join(os.path.dirname(os.path.abspath(args.load)), "videos", "eval.gif"), frames,
-                  eval_env.metadata)
+        gif = os.path.join(os.path.dirname(os.path.abspath(args.load)), "videos", "eval.gif")
+        write_gif(gif, frames, eval_env.metadata)
 
 
 def write_gif(path: str, frames, metadata: dict):
