@@ -2,13 +2,13 @@
 bad input, rendering, checkpoint round-trip and a scripted controller against random actions."""
 import math
 import os
-import pickle
 
 import numpy as np
 import pytest
 from nav_reference import run as reference_run
 from pettingzoo.test import parallel_api_test
 
+import matd3
 import multi_robot_nav as nav
 
 MAPS = ("empty", "obstacles")
@@ -332,9 +332,6 @@ def test_rgb_array_render(map_name):
         assert nav.parallel_env().render() is None  # no render mode: nothing drawn
 
 
-RENDER_KEYS = ("screen", "game_font", "viewer", "renderOn")  # what the scripts leave out of a checkpoint
-
-
 @pytest.mark.parametrize("map_name", MAPS)
 def test_checkpoint_round_trip(map_name):
     env = nav.parallel_env(map_name=map_name, max_steps=40)
@@ -356,12 +353,10 @@ def test_checkpoint_round_trip(map_name):
 
     for a in actions[:7]:
         env.step(a)
-    saved = pickle.dumps(({k: v for k, v in env.unwrapped.__dict__.items() if k not in RENDER_KEYS}, list(env.agents)))
+    saved = matd3.env_state(env)  # what a script's checkpoint stores of the env, and how it restores it
     other = nav.parallel_env(map_name=map_name, max_steps=40)
     other.reset(seed=99)
-    raw, agents = pickle.loads(saved)
-    other.unwrapped.__dict__.update(raw)
-    other.agents = agents
+    matd3.set_env_state(other, saved)
     np.testing.assert_array_equal(play(env, 7), play(other, 7))
 
 
