@@ -483,3 +483,9 @@ def test_nav_references_are_the_readme_table():
                 policy = "random" if cells[1].startswith("uniform random") else "scripted"
                 rows.setdefault(names[cells[0]], {})[policy] = dict(zip(report.EPISODE_METRICS, map(float, cells[2:5])))
     assert rows == report.NAV_REFERENCES
+
+
+def test_trailing_mean_by_hand():
+    """The episode-metric curves' smoothing: the mean of each value and the window - 1 before it."""
+    np.testing.assert_allclose(report.trailing_mean([0, 1, 0, 1, 1], 3), [0, 0.5, 1 / 3, 2 / 3, 2 / 3])
+    np.testing.assert_allclose(report.trailing_mean([2.0, 4.0], 1), [2.0, 4.0])  # window 1: unchanged

@@ -579,9 +579,18 @@ def curve_band(data):
     return mean - half, mean + half
 
 
-def curve_figure(runs, scale, path, references=None):
+def trailing_mean(values, window):
+    """Each evaluation's mean with the window - 1 before it (fewer at the start): the curve of a noisy metric."""
+    values = np.asarray(values, float)
+    cum = np.concatenate([[0.0], np.cumsum(values)])
+    end = np.arange(1, len(values) + 1)
+    start = np.maximum(0, end - window)
+    return (cum[end] - cum[start]) / (end - start)
+
+
+def curve_figure(runs, scale, path, references=None, smooth=1):
     """Learning curves per task; returns the seed counts drawn (empty: no figure). references: {env: {name:
-    value}}, drawn as dashed horizontal lines."""
+    value}}, drawn as dashed horizontal lines; smooth > 1: each seed's curve is its trailing_mean first."""
     envs = sorted({e for (e, _), seeds in runs.items() if any(scale in s for s in seeds)})
     if not envs:
         return []
@@ -593,7 +602,7 @@ def curve_figure(runs, scale, path, references=None):
             if e != env or not seeds:
                 continue
             n = min(len(s["steps"]) for s in seeds)
-            steps, data = seeds[0]["steps"][:n], np.stack([s[scale][:n] for s in seeds])
+            steps, data = seeds[0]["steps"][:n], np.stack([trailing_mean(s[scale][:n], smooth) for s in seeds])
             (line,) = ax.plot(steps, data.mean(0), label=f"{label} ({plural(len(seeds), 'seed')})")
             counts.append(len(seeds))
             if len(seeds) > 1:
@@ -664,8 +673,10 @@ def episode_metrics_report(runs, out):
                          + "".join(f" {fmt(refs[n][metric]) if n in refs else 'n/a'} |" for n in names))
         lines += ["", interval_note([len(m["final"]["values"]) for m in table.values()]), ""]
         refs = {env: {f"{n} policy": r[metric] for n, r in found.items()} for env, found in NAV_REFERENCES.items()}
-        counts = curve_figure(runs, metric, os.path.join(out, f"curves_{metric}.png"), refs)
-        lines += [f"![learning curves, {metric}](curves_{metric}.png)", "", curve_note(counts), ""]
+        counts = curve_figure(runs, metric, os.path.join(out, f"curves_{metric}.png"), refs, SMOOTH_WINDOW)
+        lines += [f"![learning curves, {metric}](curves_{metric}.png)", "",
+                  f"Each seed's curve is the trailing mean of {SMOOTH_WINDOW} evaluations (a single evaluation "
+                  "averages only a few episodes). " + curve_note(counts), ""]
     return lines
 
 
