@@ -125,7 +125,8 @@ def test_script_copied_alone_trains_an_mpe2_task(script, tmp_path):
                          capture_output=True, text=True)
     assert out.returncode == 0, out.stderr[-2000:]
     assert len(read_eval(run_dir(tmp_path))) == 2  # evaluations at steps 150 and 300
-    for env_id, module in (("multi_robot_nav_obstacles", "multi_robot_nav"), ("simple_spread_multigoal", "simple_spread_multigoal")):
+    extra = (("multi_robot_nav_obstacles", "multi_robot_nav"), ("simple_spread_multigoal", "simple_spread_multigoal"))
+    for env_id, module in extra:
         out = subprocess.run([sys.executable, script, "--env-id", env_id], cwd=tmp_path, capture_output=True, text=True)
         assert out.returncode != 0 and "Traceback" not in out.stderr
         assert out.stderr.strip().splitlines()[-1] == f"error: --env-id {env_id} needs {module}.py next to this script"

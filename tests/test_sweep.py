@@ -72,6 +72,19 @@ def test_sweep_runs_skips_finished_and_replaces_stale_folders(tmp_path, capsys):
     assert len(report.load_runs([str(tmp_path / "out")])[(ENV, "matd3")]) == 2
 
 
+def test_eta_counts_what_a_running_run_has_done(tmp_path):
+    """A running run's remaining steps start from its latest evaluation, not from where it was started."""
+    path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1], LONG)  # 900 steps
+    run = sweep.plan(sweep.load_sweep(path), str(tmp_path / "out"), str(tmp_path / "s"))[0]
+    run.start_step = 300
+    assert sweep.progress(run) == 300  # nothing evaluated since the start
+    os.makedirs(os.path.join(run.work_dir, "runs", "r"))
+    with open(os.path.join(run.work_dir, "runs", "r", "eval.csv"), "w") as f:
+        f.write("global_step,team_return\n450,-20.0\n600,-18.0\n")
+    assert sweep.progress(run) == 600
+    assert sweep.eta_text([(run, run.total - sweep.progress(run))], {(ENV, "matd3"): 1.0}, 1) == "ETA 5 min"
+
+
 def test_unfinished_run_is_not_done(tmp_path):
     """A run whose training exited 0 but whose eval.csv stops short of the budget is not published."""
     path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1])

@@ -262,6 +262,11 @@ def known_rates(out):
     return rates
 
 
+def progress(run):
+    """The step a running training has reached: its scratch eval.csv, or where it started if it has not evaluated."""
+    return max(run.start_step, last_step(run.work_dir))
+
+
 def eta_text(runs_left, rates, workers):
     """Total ETA of the runs left (with the steps each still needs) from the measured steps/s."""
     if not runs_left:
@@ -477,8 +482,7 @@ def run_all(runs, todo, out, rates, cli):
             if state == "failed":
                 failed.append(run)
             rates = known_rates(out) or rates
-            left = [(r, r.total - r.start_step) for r in queue] + \
-                [(r, r.total - max(r.start_step, last_step(r.work_dir))) for r in running]
+            left = [(r, r.total - r.start_step) for r in queue] + [(r, r.total - progress(r)) for r in running]
             what = {"done": "done", "stopped": "stopped (checkpoint kept)",
                     "failed": f"FAILED (exit {run.proc.returncode}, see {run.work_dir}/stdout.log)"}[state]
             print(f"{run.name} {what} in {(time.time() - run.started) / 60:.1f} min; {done} done, {len(running)} running, "
