@@ -70,6 +70,14 @@ def test_sweep_runs_skips_finished_and_replaces_stale_folders(tmp_path, capsys):
     assert (seed2 / "DONE").exists() and not (seed2 / "runs" / "stale").exists()
     assert (seed1 / "DONE").stat().st_mtime_ns == done_mtime  # the finished run was skipped
     assert len(report.load_runs([str(tmp_path / "out")])[(ENV, "matd3")]) == 2
+    record = tmp_path / "out" / "sweep.json"
+    assert json.loads(record.read_text())["seeds"] == [1, 2]
+    # a subset sweep file (seed 1 only) into the same folder must not replace the folder's record
+    subset = write_sweep(tmp_path / "subset.json", tmp_path / "out", [1])
+    capsys.readouterr()
+    assert sweep.main([subset, "--workers", "1", *scratch]) == 0
+    assert json.loads(record.read_text())["seeds"] == [1, 2]
+    assert "leaves out 1 published run" in capsys.readouterr().out
 
 
 def test_eta_counts_what_a_running_run_has_done(tmp_path):

@@ -445,13 +445,27 @@ def main(argv=None):
             print(f"{r.name}: {how_it_starts(r)} (scratch {r.work_dir})")
         return 0
     os.makedirs(out, exist_ok=True)
-    shutil.copy(cli.sweep, os.path.join(out, "sweep.json"))
+    record_sweep_file(cli.sweep, out, runs)
     handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     try:
         return run_all(runs, todo, out, rates, cli)
     finally:
         signal.signal(signal.SIGINT, handlers[0])
         signal.signal(signal.SIGTERM, handlers[1])
+
+
+def record_sweep_file(path, out, runs):
+    """Copy the sweep file to out/sweep.json, the record of what fills the folder, unless it leaves out runs
+    published there (a subset file, e.g. one algorithm's seeds 2-3): then the folder keeps its record."""
+    names = {r.name for r in runs}
+    published = {os.path.relpath(os.path.dirname(p), out) for p in glob.glob(os.path.join(out, "*", "*", "*", "DONE"))}
+    left_out = sorted(published - names)
+    target = os.path.join(out, "sweep.json")
+    if left_out and os.path.exists(target):
+        print(f"kept {target}: {os.path.basename(path)} leaves out {len(left_out)} published run(s) "
+              f"(e.g. {left_out[0]})", flush=True)
+        return
+    shutil.copy(path, target)
 
 
 def how_it_starts(run):
@@ -624,7 +638,7 @@ def slurm_submit(cli, sweep, runs, todo, out, scratch):
         k += 1
         folder = os.path.join(out, ".slurm", f"{stamp}-{k}")
     os.makedirs(os.path.join(folder, "logs"))
-    shutil.copy(cli.sweep, os.path.join(out, "sweep.json"))
+    record_sweep_file(cli.sweep, out, runs)
     submission = {"submitted": time.time(), "sweep_file": os.path.abspath(cli.sweep), "out": out, "scratch": scratch,
                   "checkpoint_every": cli.checkpoint_every, "algorithms": sweep["algorithms"], "flags": sweep["flags"],
                   "runs": [[r.env_id, r.label, r.seed] for r in todo]}
