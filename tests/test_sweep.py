@@ -124,7 +124,8 @@ def test_interrupted_sweep_keeps_checkpoints_and_resumes_exactly(signum, tmp_pat
     proc.send_signal(signum)
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 128 + signum and "Traceback" not in err, out + err
-    assert "interrupted" in out
+    assert "seed1 stopped (checkpoint kept)" in out and "ETA" not in out.split("stopping")[1]  # no ETA of a stop
+    assert "interrupted after" in out and "0 done, 1 unfinished (checkpoints kept)" in out
     work = os.path.dirname(log[0])
     assert processes_mentioning(work) == []  # no orphaned training
     assert "stopped at step" in open(log[0]).read()  # it wrote its checkpoint on the forwarded signal

@@ -499,11 +499,12 @@ def run_all(runs, todo, out, rates, cli):
             left = [(r, r.total - r.start_step) for r in queue] + [(r, r.total - progress(r)) for r in running]
             what = {"done": "done", "stopped": "stopped (checkpoint kept)",
                     "failed": f"FAILED (exit {run.proc.returncode}, see {run.work_dir}/stdout.log)"}[state]
-            print(f"{run.name} {what} in {(time.time() - run.started) / 60:.1f} min; {done} done, {len(running)} running, "
-                  f"{len(queue)} left; {eta_text(left, rates, cli.workers)}", flush=True)
+            status = (f"{done} done, {len(running)} still stopping" if interrupt.signals else
+                      f"{done} done, {len(running)} running, {len(queue)} left; {eta_text(left, rates, cli.workers)}")
+            print(f"{run.name} {what} in {(time.time() - run.started) / 60:.1f} min; {status}", flush=True)
     if interrupt.signals:
-        print(f"sweep interrupted after {(time.time() - t0) / 60:.1f} min: finished runs are kept; "
-              "rerun the same command to resume the others from their checkpoints", flush=True)
+        print(f"sweep interrupted after {(time.time() - t0) / 60:.1f} min: {done} done, {len(runs) - done} unfinished "
+              "(checkpoints kept); rerun the same command to resume them", flush=True)
         return interrupt.status()
     print(f"sweep finished in {(time.time() - t0) / 60:.1f} min; {len(failed)} failed", flush=True)
     return 1 if failed else 0
