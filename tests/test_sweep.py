@@ -80,6 +80,21 @@ def test_sweep_runs_skips_finished_and_replaces_stale_folders(tmp_path, capsys):
     assert "leaves out 1 published run" in capsys.readouterr().out
 
 
+def test_a_run_finished_by_another_sweep_meanwhile_is_not_started_again(tmp_path):
+    """Two sweeps may share a sweep file (the run lock keeps them apart); one that planned a run before the other
+    finished it must not resume it past its end."""
+    scratch = str(tmp_path / "scratch")
+    path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1])
+    planned = sweep.plan(sweep.load_sweep(path), str(tmp_path / "out"), scratch)  # planned while unfinished
+    assert not planned[0].finished()
+    assert sweep.main([path, "--workers", "1", "--scratch", scratch]) == 0  # the other sweep finishes it
+    assert sweep.start(planned[0], 100) is None and planned[0].skipped == "finished by another sweep meanwhile"
+    assert planned[0].lock is None and planned[0].proc is None
+    planned[0].skipped = None
+    assert sweep.start(planned[0], 100) is None  # the lock was released: a second try is not "in use"
+    assert planned[0].skipped == "finished by another sweep meanwhile"
+
+
 def test_eta_counts_what_a_running_run_has_done(tmp_path):
     """A running run's remaining steps start from its latest evaluation, not from where it was started."""
     path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1], LONG)  # 900 steps

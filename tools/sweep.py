@@ -150,7 +150,7 @@ class Run:
         self.out_dir = os.path.join(out, env_id, label, f"seed{seed}")
         self.work_dir = os.path.join(scratch, env_id, label, f"seed{seed}-{digest}")
         self.name = os.path.join(env_id, label, f"seed{seed}")
-        self.proc = self.log = self.lock = None
+        self.proc = self.log = self.lock = self.skipped = None
         self.started = self.start_step = None
 
     def command(self, checkpoint_every):
@@ -301,13 +301,19 @@ class Interrupt:
 
 
 def start(run, checkpoint_every):
-    """Start run's training in its scratch folder (fresh, resumed or extended); None if another process holds it."""
+    """Start run's training in its scratch folder (fresh, resumed or extended). None where another sweep holds
+    the run or has finished it since this one planned (two sweeps may share a sweep file); run.skipped says which."""
     os.makedirs(run.work_dir, exist_ok=True)
     lock = open(os.path.join(run.work_dir, ".lock"), "w")
     try:
         fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
         lock.close()
+        run.skipped = "its scratch folder is in use by another sweep"
+        return None
+    if run.finished():
+        lock.close()
+        run.skipped = "finished by another sweep meanwhile"
         return None
     ckpt, step = run.checkpoint()
     if ckpt:
@@ -482,7 +488,7 @@ def run_all(runs, todo, out, rates, cli):
             run = queue.pop(0)
             proc = start(run, cli.checkpoint_every)
             if proc is None:
-                print(f"{run.name}: its scratch folder is in use by another sweep; skipped", flush=True)
+                print(f"{run.name}: {run.skipped}; skipped", flush=True)
                 continue
             interrupt.procs.append(proc)
             running.append(run)
@@ -751,6 +757,9 @@ def run_task(runs_path, index):
         say("stopped by Slurm before it started")
         return EXIT_STOPPED
     proc = start(run, submission["checkpoint_every"])
+    if proc is None and run.finished():
+        say(f"finished by another sweep meanwhile in {run.out_dir}; nothing to do")
+        return 0
     if proc is None:
         say(f"FAILED: its scratch folder {run.work_dir} is in use by another sweep")
         return 1
