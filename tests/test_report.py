@@ -489,3 +489,15 @@ def test_trailing_mean_by_hand():
     """The episode-metric curves' smoothing: the mean of each value and the window - 1 before it."""
     np.testing.assert_allclose(report.trailing_mean([0, 1, 0, 1, 1], 3), [0, 0.5, 1 / 3, 2 / 3, 2 / 3])
     np.testing.assert_allclose(report.trailing_mean([2.0, 4.0], 1), [2.0, 4.0])  # window 1: unchanged
+
+
+def test_env_step_axes_are_in_scientific_notation(tmp_path):
+    """An env-steps axis up to 4e5 gets its power of ten once at the axis end, not six digits per tick."""
+    fig, axes = report.panels(2, 3)
+    for ax, xlabel in zip(axes, ("env steps", "interval")):
+        ax.plot([0, 400_000], [0, 1], label="a")
+        report.finish(ax, "t", xlabel, "y")
+    report.save(fig, str(tmp_path / "f.png"))
+    steps, other = (ax.xaxis.get_offset_text().get_text() for ax in axes)
+    assert "10^{5}" in steps or steps == "1e5", steps
+    assert other == ""  # other axes keep their own tick labels

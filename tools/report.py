@@ -561,6 +561,9 @@ def finish(ax, title, xlabel, ylabel):
 def save(fig, path):
     import matplotlib.pyplot as plt
 
+    for ax in fig.axes:  # env steps as "x 1e5" at the axis end: 6-digit tick labels run into each other
+        if ax.get_xlabel() == "env steps":
+            ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
