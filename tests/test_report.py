@@ -14,7 +14,7 @@ sys.path.insert(0, os.path.join(ROOT, "tools"))
 import report  # noqa: E402
 
 # t(0.975, 2) from a table, so that the n = 3 checks do not lean on scipy's own t
-T975 = {2: 4.302652729749464}
+T975 = {2: 4.302652729749464, 4: 2.7764451051977987}  # t(0.975, dof)
 
 
 def fake_run(root, env, label, seed, returns, paper=True, noise=None, mech=None, command=None):
@@ -501,3 +501,25 @@ def test_env_step_axes_are_in_scientific_notation(tmp_path):
     steps, other = (ax.xaxis.get_offset_text().get_text() for ax in axes)
     assert "10^{5}" in steps or steps == "1e5", steps
     assert other == ""  # other axes keep their own tick labels
+
+
+def test_episode_metric_intervals_stay_in_range_and_differences_by_hand(tmp_path):
+    """Rates near 1 over 3 seeds: the t-interval is cut at 1 (and arrivals at 3 robots); MATD3_AHD - MATD3 is the
+    Welch interval of the two groups' final values."""
+    env = "multi_robot_nav"
+    for seed, last in zip((1, 2, 3), (1.0, 0.9, 0.8)):
+        nav_run(tmp_path, env, "matd3", seed, [0.0] * 8 + [last, last])
+    for seed, last in zip((1, 2, 3), (0.6, 0.7, 0.5)):
+        nav_run(tmp_path, env, "matd3_ahd", seed, [0.0] * 8 + [last, last])
+    text = report_text(tmp_path)
+    section = text[text.index("## Episode metrics"):text.index("final collision_rate")]
+    half = T975[2] * 0.1 / math.sqrt(3)  # 0.25: 0.90 + 0.25 > 1
+    assert f"| {env} | matd3 | 3 | 0.90 +- 0.10 | [{0.9 - half:.2f}, 1.00] | s1 1.00, s2 0.90, s3 0.80 |" in section
+    assert f"| {env} | matd3_ahd | 3 | 0.60 +- 0.10 | [{0.6 - half:.2f}, {0.6 + half:.2f}] |" in section
+    diff, (lo, hi), dof = report.welch([0.6, 0.7, 0.5], [1.0, 0.9, 0.8])
+    se = math.sqrt(0.01 / 3 + 0.01 / 3)  # by hand: equal variances, dof = 4
+    assert dof == pytest.approx(4.0) and hi - diff == pytest.approx(T975[4] * se)
+    assert f"| -0.30 [{lo:.2f}, {hi:.2f}] (dof 4.0) |" in section
+    assert "Intervals are cut to what success_rate can be, [0, 1]." in section
+    arrivals = text[text.index("final arrivals"):]
+    assert f"| {env} | matd3 | 3 | 2.70 +- 0.30 | [{2.7 - 3 * half:.2f}, 3.00] |" in arrivals

@@ -61,8 +61,9 @@ Both return scales are reported; for `paper_return` the paper's own numbers (Tab
 PAPER_BEST) stand beside ours.
 
 Episode metrics (the robot tasks' success_rate, collision_rate, arrivals columns): the final value
-with its interval (as for the returns) beside the reference policies of benchmarks/nav_reference.py,
-and curves.
+with its interval (as for the returns, then cut to what the metric can be: a rate to [0, 1]), the
+difference from each baseline on the same task (Welch), beside the reference policies of
+benchmarks/nav_reference.py, and curves.
 
 DDU, for runs whose mechanisms.csv has ddu/actor_interval: the share of the logged training steps at
 each interval 1-4 per seed (ddu_intervals.png and a table).
@@ -158,6 +159,9 @@ PAPER_HEADER = {"final": "paper, mean +- std (Table 10)", "best smoothed": "pape
 # of benchmarks/nav_reference.py (`--episodes 200 --seed 0`, 3 robots, 24 beams, 200 steps; the README
 # table "Reference policies"), drawn beside the learned ones.
 EPISODE_METRICS = ("success_rate", "collision_rate", "arrivals")
+# what each can be: a t-interval of 3 seeds near a bound would pass it, so the report cuts it there
+# (arrivals: of the env ids' 3 robots)
+METRIC_RANGE = {"success_rate": (0.0, 1.0), "collision_rate": (0.0, 1.0), "arrivals": (0.0, 3.0)}
 NAV_REFERENCES = {
     "multi_robot_nav": {"random": {"success_rate": 0.0, "collision_rate": 1.0, "arrivals": 0.03},
                         "scripted": {"success_rate": 1.0, "collision_rate": 0.0, "arrivals": 3.0}},
@@ -652,15 +656,23 @@ def noise_figure(runs, path):
 
 # --- episode metrics (the robot tasks) -------------------------------------------------------
 
-def episode_metrics_report(runs, out):
+def episode_metrics_report(runs, out, baselines=BASELINES):
     """Per metric of EPISODE_METRICS that some run logs: the final value (mean of the last 20% of the
-    evaluations) per task and algorithm with its interval and per-seed values, the reference policies
-    beside it, and learning curves with the references as lines. [] when no run has them."""
+    evaluations) per task and algorithm with its interval (cut to METRIC_RANGE) and per-seed values, the
+    difference from each baseline on the same task, the reference policies beside it, and learning curves
+    with the references as lines. [] when no run has them."""
     lines = []
     for metric in EPISODE_METRICS:
         table = summarise(runs, metric)
         if not table:
             continue
+        low, high = METRIC_RANGE[metric]
+        cut = False
+        for m in table.values():
+            ci = m["final"]["ci"]
+            if np.all(np.isfinite(ci)) and (ci[0] < low or ci[1] > high):
+                m["final"]["ci"], cut = (max(ci[0], low), min(ci[1], high)), True
+        bases = [b for b in baselines if any((env, b) in table and label != b for env, label in table)]
         if not lines:
             lines = ["## Episode metrics", "",
                      "Final value per run: the mean of its last 20% of evaluations (each evaluation is the mean "
@@ -668,13 +680,30 @@ def episode_metrics_report(runs, out):
                      "(NAV_REFERENCES).", ""]
         names = sorted({n for e, _ in table for n in NAV_REFERENCES.get(e, {})})
         header = f"| task | algorithm | seeds | final {metric}: mean +- std | 95% CI | per seed |"
-        header += "".join(f" {n} policy |" for n in names)
+        header += "".join(f" vs {b}: A - B [95% CI] |" for b in bases) + "".join(f" {n} policy |" for n in names)
         lines += [header, "|" + "---|" * (header.count("|") - 1)]
+        methods = set()
         for (env, label), m in sorted(table.items()):
-            refs = NAV_REFERENCES.get(env, {})
-            lines.append(f"| {env} | {label} | {stat_cells(m['final'])} |"
+            refs, cells = NAV_REFERENCES.get(env, {}), []
+            for base in bases:
+                if (env, base) in table and base != label:
+                    diff, ci, method, dof = difference(m["final"]["values"], table[(env, base)]["final"]["values"])
+                    methods.add(method)
+                    dof_text = f" (dof {dof:.1f})" if method == "welch" and np.isfinite(dof) else ""
+                    cells.append(f" {diff:+.2f} {fmt_ci(ci)}{dof_text} |")
+                else:
+                    cells.append("  |")
+            lines.append(f"| {env} | {label} | {stat_cells(m['final'])} |" + "".join(cells)
                          + "".join(f" {fmt(refs[n][metric]) if n in refs else 'n/a'} |" for n in names))
-        lines += ["", interval_note([len(m["final"]["values"]) for m in table.values()]), ""]
+        lines += ["", interval_note([len(m["final"]["values"]) for m in table.values()])]
+        if cut:
+            lines[-1] += f" Intervals are cut to what {metric} can be, [{low:g}, {high:g}]."
+        if methods:
+            how = {"welch": "95% Welch t-interval (Welch-Satterthwaite dof shown)",
+                   "bootstrap": f"two-sample 95% percentile bootstrap where both have {BOOTSTRAP_MIN_RUNS}+ seeds",
+                   "none": "n/a where either has one seed"}
+            lines[-1] += " A - B, the difference of the means: " + "; ".join(how[m] for m in sorted(methods)) + "."
+        lines.append("")
         refs = {env: {f"{n} policy": r[metric] for n, r in found.items()} for env, found in NAV_REFERENCES.items()}
         counts = curve_figure(runs, metric, os.path.join(out, f"curves_{metric}.png"), refs, SMOOTH_WINDOW)
         lines += [f"![learning curves, {metric}](curves_{metric}.png)", "",
@@ -1111,7 +1140,7 @@ def write_report(folders, out, baselines=BASELINES, runs=None):
         if counts:
             lines += [f"![learning curves, {scale}](curves_{scale}.png)", "", curve_note(counts), ""]
     lines += across_tasks(runs)
-    lines += episode_metrics_report(runs, out)
+    lines += episode_metrics_report(runs, out, baselines)
     if noise_figure(runs, os.path.join(out, "aep_noise.png")):
         lines += ["## AEP noise", "", "![AEP noise std per agent](aep_noise.png)", ""]
     lines += ddu_report(runs, out)
