@@ -95,6 +95,34 @@ def test_a_run_finished_by_another_sweep_meanwhile_is_not_started_again(tmp_path
     assert planned[0].skipped == "finished by another sweep meanwhile"
 
 
+def test_a_full_disk_while_publishing_loses_nothing(tmp_path, capsys, monkeypatch):
+    """The copy to the out folder fails (ENOSPC): the sweep says so in one line and exits 1, nothing is marked
+    finished, the half copy is gone, and a rerun publishes the run from its scratch folder without training it."""
+    import errno
+    import shutil
+
+    scratch = ["--scratch", str(tmp_path / "scratch")]
+    path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1])
+    real_copytree = shutil.copytree
+
+    def full_disk(src, dst, *args, **kw):
+        real_copytree(src, dst, *args, **kw)  # it lands (copytree recurses through this name), then the disk is full
+        if str(dst).endswith(".publishing"):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(sweep.shutil, "copytree", full_disk)
+    assert sweep.main([path, "--workers", "1", *scratch]) == 1
+    out = capsys.readouterr().out
+    assert "FAILED (could not be published to" in out and "No space left on device" in out and "rerun" in out
+    seed1 = tmp_path / "out" / ENV / "matd3" / "seed1"
+    assert not seed1.exists() and not os.path.exists(str(seed1) + ".publishing")
+    monkeypatch.setattr(sweep.shutil, "copytree", real_copytree)
+    work = glob.glob(str(tmp_path / "scratch" / ENV / "matd3" / "seed1-*"))[0]
+    trained = eval_csv(work)
+    assert sweep.main([path, "--workers", "1", *scratch]) == 0
+    assert (seed1 / "DONE").exists() and eval_csv(seed1) == trained  # published as trained, no row added
+
+
 def test_eta_counts_what_a_running_run_has_done(tmp_path):
     """A running run's remaining steps start from its latest evaluation, not from where it was started."""
     path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1], LONG)  # 900 steps

@@ -150,7 +150,7 @@ class Run:
         self.out_dir = os.path.join(out, env_id, label, f"seed{seed}")
         self.work_dir = os.path.join(scratch, env_id, label, f"seed{seed}-{digest}")
         self.name = os.path.join(env_id, label, f"seed{seed}")
-        self.proc = self.log = self.lock = self.skipped = None
+        self.proc = self.log = self.lock = self.skipped = self.failure = None
         self.started = self.start_step = None
 
     def command(self, checkpoint_every):
@@ -366,10 +366,17 @@ def finish(run):
         with open(os.path.join(run.work_dir, "seconds"), "a") as f:
             f.write(f"{seconds:.1f}\n")
         total_seconds = sum(float(x) for x in open(os.path.join(run.work_dir, "seconds")).read().split())
-        publish(run, total_seconds)
-        state = "done"
+        try:
+            publish(run, total_seconds)
+            state = "done"
+        except OSError as e:  # a full disk, say: the finished run stays whole in its scratch folder
+            shutil.rmtree(run.out_dir + ".publishing", ignore_errors=True)
+            run.failure = (f"could not be published to {run.out_dir} ({e.strerror or e}); it is complete in "
+                           f"{run.work_dir}: rerun the sweep to publish it")
+            state = "failed"
     else:
         state = "stopped" if rc == EXIT_STOPPED else "failed"
+        run.failure = f"exit {rc}, see {run.work_dir}/stdout.log"
         if state == "stopped":
             with open(os.path.join(run.work_dir, "seconds"), "a") as f:
                 f.write(f"{seconds:.1f}\n")
@@ -504,7 +511,7 @@ def run_all(runs, todo, out, rates, cli):
             rates = known_rates(out) or rates
             left = [(r, r.total - r.start_step) for r in queue] + [(r, r.total - progress(r)) for r in running]
             what = {"done": "done", "stopped": "stopped (checkpoint kept)",
-                    "failed": f"FAILED (exit {run.proc.returncode}, see {run.work_dir}/stdout.log)"}[state]
+                    "failed": f"FAILED ({run.failure})"}[state]
             status = (f"{done} done, {len(running)} still stopping" if interrupt.signals else
                       f"{done} done, {len(running)} running, {len(queue)} left; {eta_text(left, rates, cli.workers)}")
             print(f"{run.name} {what} in {(time.time() - run.started) / 60:.1f} min; {status}", flush=True)
@@ -772,6 +779,9 @@ def run_task(runs_path, index):
     if state == "done":
         say(f"done; published to {run.out_dir}")
         return 0
+    if state == "failed" and proc.returncode == 0:  # trained to the end, not published
+        say(f"FAILED: {run.failure}")
+        return 1
     if state == "failed":
         with open(os.path.join(run.work_dir, "stdout.log"), errors="replace") as f:
             print("".join(f.readlines()[-20:]), end="", flush=True)
