@@ -123,6 +123,26 @@ def test_a_full_disk_while_publishing_loses_nothing(tmp_path, capsys, monkeypatc
     assert (seed1 / "DONE").exists() and eval_csv(seed1) == trained  # published as trained, no row added
 
 
+def test_progress_counts_runs_that_another_sweep_is_training(tmp_path, capsys):
+    """A second sweep on the same file sees the run the first one holds as running elsewhere, and its ETA counts
+    that sweep's worker beside its own."""
+    import fcntl
+
+    scratch = str(tmp_path / "scratch")
+    path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1, 2])
+    runs = sweep.plan(sweep.load_sweep(path), str(tmp_path / "out"), scratch)
+    os.makedirs(runs[0].work_dir)
+    with open(os.path.join(runs[0].work_dir, ".lock"), "w") as held:  # the other sweep, training seed 1
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        assert sweep.held_elsewhere(runs[0]) and not sweep.held_elsewhere(runs[1])
+        text, left, workers = sweep.left_text(runs, 1)
+        assert text == "2 left, 1 of them running in another sweep" and workers == 2
+        assert [steps for _, steps in left] == [300, 300]
+        assert sweep.main([path, "--dry-run", "--scratch", scratch]) == 0
+        assert "2 to run, 1 of them running in another sweep" in capsys.readouterr().out
+    assert not sweep.held_elsewhere(runs[0])  # released
+
+
 def test_eta_counts_what_a_running_run_has_done(tmp_path):
     """A running run's remaining steps start from its latest evaluation, not from where it was started."""
     path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1], LONG)  # 900 steps

@@ -264,7 +264,29 @@ def known_rates(out):
 
 def progress(run):
     """The step a running training has reached: its scratch eval.csv, or where it started if it has not evaluated."""
-    return max(run.start_step, last_step(run.work_dir))
+    return max(run.start_step or 0, last_step(run.work_dir))
+
+
+def held_elsewhere(run):
+    """Whether another sweep holds this run's lock now (it is training there)."""
+    path = os.path.join(run.work_dir, ".lock")
+    if not os.path.exists(path):
+        return False
+    with open(path) as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            return True
+        fcntl.flock(f, fcntl.LOCK_UN)
+        return False
+
+
+def left_text(queue, workers):
+    """'K left[, J of them running in another sweep]; ETA': the other sweeps' runs count as workers beside ours."""
+    elsewhere = [r for r in queue if held_elsewhere(r)]
+    left = [(r, 0 if r.finished() else r.total - progress(r)) for r in queue]
+    text = f"{len(queue)} left" + (f", {len(elsewhere)} of them running in another sweep" if elsewhere else "")
+    return text, left, workers + len(elsewhere)
 
 
 def eta_text(runs_left, rates, workers):
@@ -450,9 +472,9 @@ def main(argv=None):
     if cli.backend == "slurm":
         return slurm_submit(cli, sweep, runs, todo, out, scratch)
     rates = known_rates(out)
-    print(f"{len(runs)} runs in {out}: {len(runs) - len(todo)} finished, 0 running, {len(todo)} to run; "
-          f"{eta_text([(r, r.total - r.start_step) for r in todo], rates, cli.workers)} with {cli.workers} worker(s)",
-          flush=True)
+    text, left, workers = left_text(todo, cli.workers)
+    print(f"{len(runs)} runs in {out}: {len(runs) - len(todo)} finished, 0 running, {text.replace('left', 'to run', 1)}; "
+          f"{eta_text(left, rates, workers)} with {cli.workers} worker(s)", flush=True)
     if cli.dry_run:
         for r in todo:
             print(f"{r.name}: {how_it_starts(r)} (scratch {r.work_dir})")
@@ -509,11 +531,14 @@ def run_all(runs, todo, out, rates, cli):
             if state == "failed":
                 failed.append(run)
             rates = known_rates(out) or rates
-            left = [(r, r.total - r.start_step) for r in queue] + [(r, r.total - progress(r)) for r in running]
             what = {"done": "done", "stopped": "stopped (checkpoint kept)",
                     "failed": f"FAILED ({run.failure})"}[state]
-            status = (f"{done} done, {len(running)} still stopping" if interrupt.signals else
-                      f"{done} done, {len(running)} running, {len(queue)} left; {eta_text(left, rates, cli.workers)}")
+            if interrupt.signals:
+                status = f"{done} done, {len(running)} still stopping"
+            else:
+                text, left, workers = left_text(queue, cli.workers)
+                left += [(r, r.total - progress(r)) for r in running]
+                status = f"{done} done, {len(running)} running, {text}; {eta_text(left, rates, workers)}"
             print(f"{run.name} {what} in {(time.time() - run.started) / 60:.1f} min; {status}", flush=True)
     if interrupt.signals:
         print(f"sweep interrupted after {(time.time() - t0) / 60:.1f} min: {done} done, {len(runs) - done} unfinished "
