@@ -13,6 +13,7 @@ changed equation: both move the returns by far more than that.
 import json
 import os
 
+import numpy as np
 import pytest
 import torch
 from helpers import run_dir, run_script, tb_scalars
@@ -54,12 +55,42 @@ def test_golden_run_reproduces(name, tmp_path):
     with open(path) as f:
         want = json.load(f)
     assert want["flags"] == flags, "the golden was written with other flags: regenerate it on purpose"
-    if capability == want["cpu_capability"]:
+    compare(got, want, exact=capability == want["cpu_capability"])
+
+
+def eval_rows(text):
+    return np.array([[float(v) for v in line.split(",")] for line in text.splitlines()[1:]])
+
+
+def compare(got, want, exact):
+    """Exact equality on the goldens' machine kind; elsewhere every number within rtol 1e-3."""
+    if exact:
         assert got["eval_csv"] == want["eval_csv"]
         assert got["final_losses"] == want["final_losses"]
-    else:  # other vector kernels: float sums may round differently
-        got_rows = [[float(v) for v in line.split(",")] for line in got["eval_csv"].splitlines()[1:]]
-        want_rows = [[float(v) for v in line.split(",")] for line in want["eval_csv"].splitlines()[1:]]
-        assert got["eval_csv"].splitlines()[0] == want["eval_csv"].splitlines()[0]
-        assert got_rows == pytest.approx(want_rows, rel=1e-3)
-        assert got["final_losses"] == pytest.approx(want["final_losses"], rel=1e-3)
+        return
+    # other vector kernels: float sums may round differently
+    assert got["eval_csv"].splitlines()[0] == want["eval_csv"].splitlines()[0]
+    np.testing.assert_allclose(eval_rows(got["eval_csv"]), eval_rows(want["eval_csv"]), rtol=1e-3)
+    assert sorted(got["final_losses"]) == sorted(want["final_losses"])
+    tags = sorted(want["final_losses"])
+    np.testing.assert_allclose([got["final_losses"][t] for t in tags], [want["final_losses"][t] for t in tags],
+                               rtol=1e-3)
+
+
+def scaled(golden, factor):
+    """A golden with every eval.csv number after the step column and every loss times factor."""
+    lines = golden["eval_csv"].splitlines()
+    rows = [",".join([r.split(",")[0]] + [repr(float(v) * factor) for v in r.split(",")[1:]]) for r in lines[1:]]
+    return {"eval_csv": "\n".join([lines[0], *rows]) + "\n",
+            "final_losses": {k: v * factor for k, v in golden["final_losses"].items()}}
+
+
+def test_close_match_on_another_cpu_kind_compares_numbers():
+    """The branch other CPUs take (not this machine's): a rounding-sized difference passes, a 1% one fails."""
+    with open(os.path.join(GOLDEN_DIR, "matd3_ahd.json")) as f:
+        want = json.load(f)
+    compare(scaled(want, 1 + 1e-6), want, exact=False)
+    with pytest.raises(AssertionError):
+        compare(scaled(want, 1 + 1e-6), want, exact=True)
+    with pytest.raises(AssertionError):
+        compare(scaled(want, 1.01), want, exact=False)
