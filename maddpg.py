@@ -862,7 +862,7 @@ class Run:
             if self.stop.requested:
                 path = self.write_checkpoint(step + 1)
                 self.stop.shutting_down()  # from here on a Ctrl-C cannot interrupt the way out
-                print(f"stopped at step {step + 1}; checkpoint: {path} (continue with --resume)")
+                print(f"stopped at step {step + 1}; checkpoint: {path} (continue with --resume)", flush=True)
                 self.stopped = True
                 return
         if args.checkpoint_every and args.total_timesteps % args.checkpoint_every:

@@ -265,17 +265,45 @@ def test_reader_of_stdout_going_away_does_not_break_the_run(tmp_path):
         assert f.read().splitlines()[-1].startswith("300,")
 
 
-def test_second_ctrl_c_while_shutting_down_is_clean(tmp_path):
-    """Ctrl-C, then Ctrl-C again while the run writes its checkpoint, model and logs: no traceback."""
-    proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "matd3.py"), *FLAGS, "--save-model"], cwd=tmp_path,
+def test_second_ctrl_c_aborts_cleanly(tmp_path):
+    """Ctrl-C, and once the run says it will stop, Ctrl-C again: it aborts in the middle of its step, exit 75, no
+    traceback, no half-written file; its eval.csv and its last periodic checkpoint are whole."""
+    import torch
+
+    # a big batch makes a step's update far outlast a signal's delivery; 2300 is no checkpoint step, so the first
+    # Ctrl-C lands in the next step's update rather than before a checkpoint written right after the print
+    flags = [*FLAGS, "--total-timesteps", "3000", "--batch-size", "2048", "--learning-starts", "2048",
+             "--buffer-size", "4000", "--checkpoint-every", "500", "--save-model"]
+    proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "matd3.py"), *flags], cwd=tmp_path,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     for line in proc.stdout:
-        if line.startswith("step=300"):
+        if line.startswith("step=2300"):
             proc.send_signal(signal.SIGINT)
-        if line.startswith("stopped at step"):
-            proc.send_signal(signal.SIGINT)  # during the shutdown
+        if line.startswith("stopping after this step"):  # printed (and flushed) by the first Ctrl-C's handler
             proc.send_signal(signal.SIGINT)
             break
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 75 and "Traceback" not in err and "Exception" not in err, err
-    assert glob.glob(str(tmp_path / "runs" / "*" / "checkpoint.pt"))
+    assert "aborted at step" in out and "stopped at step" not in out, out
+    run = run_dir(tmp_path)
+    assert not glob.glob(os.path.join(run, "*.tmp")) and not glob.glob(os.path.join(run, "*", "*.tmp"))
+    assert torch.load(os.path.join(run, "checkpoint.pt"), weights_only=False)["global_step"] == 2000
+    with open(os.path.join(run, "eval.csv")) as f:
+        assert [line.split(",")[0] for line in f.read().splitlines()][-1] == "2300"
+
+
+def test_ctrl_c_while_shutting_down_is_ignored():
+    """After the loop (checkpoint written, 'stopped at step' printed) the model and logs are written with Ctrl-C and
+    SIGTERM ignored: neither can interrupt the way out."""
+    module = load_script("matd3.py")
+    handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    try:
+        flag = module["StopFlag"]()
+        flag.shutting_down()
+        assert signal.getsignal(signal.SIGINT) == signal.SIG_IGN and signal.getsignal(signal.SIGTERM) == signal.SIG_IGN
+        os.kill(os.getpid(), signal.SIGINT)
+        os.kill(os.getpid(), signal.SIGTERM)  # would end this test process if it were not ignored
+        assert not flag.requested
+    finally:
+        signal.signal(signal.SIGINT, handlers[0])
+        signal.signal(signal.SIGTERM, handlers[1])
