@@ -43,6 +43,9 @@ def test_ctrl_c_then_resume_equals_uninterrupted(script, tmp_path):
     assert "resuming" in res.stdout
     assert eval_csv(tmp_path / "b") == eval_csv(tmp_path / "a")
     assert not glob.glob(str(tmp_path / "b" / "runs" / "*" / "*.tmp"))  # atomic writes leave no temp file
+    # TensorBoard too: every evaluation of the uninterrupted run, at its step, with its value
+    want, got = (eval_in_tensorboard(run_dir(tmp_path / d)) for d in ("a", "b"))
+    assert len(want) == 8 and got == want
 
 
 def test_periodic_checkpoint_after_a_crash_resumes(tmp_path):
@@ -57,7 +60,8 @@ def test_periodic_checkpoint_after_a_crash_resumes(tmp_path):
         if line.startswith("step=300"):
             proc.kill()
             break
-    proc.wait()
+    assert proc.wait() == -signal.SIGKILL  # it was killed, it did not finish
+    assert len(eval_csv(tmp_path / "b").splitlines()) < 9  # header and rows up to at most step 700
     ckpt = glob.glob(str(tmp_path / "b" / "runs" / "*" / "checkpoint.pt"))[0]
     run_script("matd3.py", ["--resume", ckpt], tmp_path / "b")
     assert eval_csv(tmp_path / "b") == eval_csv(tmp_path / "a")
@@ -93,6 +97,15 @@ def test_resume_without_the_buffer_refills_it(tmp_path):
     assert "with an empty replay buffer" in out.stdout and "done: 450 steps" in out.stdout
 
 
+def eval_in_tensorboard(run):
+    """{step: value} of eval/team_return over every event file of a run (a resumed one has two)."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(run, size_guidance={"scalars": 0})
+    acc.Reload()
+    return {e.step: e.value for e in acc.Scalars("eval/team_return")}
+
+
 def eval_steps_in_tensorboard(run):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -110,8 +123,9 @@ def test_tensorboard_keeps_every_evaluation_after_a_resume(tmp_path):
         if line.startswith("step=300"):
             proc.kill()
             break
-    proc.wait()
+    assert proc.wait() == -signal.SIGKILL
     run = run_dir(tmp_path)
+    assert len(eval_csv(tmp_path).splitlines()) < 9  # it stopped before the end
     run_script("matd3.py", ["--resume", os.path.join(run, "checkpoint.pt")], tmp_path)
     with open(os.path.join(run, "eval.csv")) as f:
         csv_steps = [int(line.split(",")[0]) for line in f.readlines()[1:]]
