@@ -83,6 +83,81 @@ def test_hsp_gets_the_td_errors_of_the_batch_just_updated(tmp_path, monkeypatch)
         torch.testing.assert_close(update[2], critic[3].mean(0))  # this update's |delta|, mean over agents
 
 
+def test_aep_and_ddu_read_this_steps_td_and_set_the_noise_and_the_actor_delay(tmp_path, monkeypatch):
+    """AEP gets delta_i = mean |y_i - Q1_i| of the batch the critic just trained on, and its sigma_i is the std of
+    agent i's exploration noise; DDU gets TD_t = mean_i delta_i, and the actor updates exactly when
+    t mod I_t = 0 with the I_t that DDU returned at this step t (Eq. 6-7, Eq. 13, Table 4)."""
+    ns = load("matd3_ahd.py")
+    log, learners, aeps = [], [], []
+
+    class RecordingLearner(ns["MATD3"]):
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            learners.append(self)
+
+        def update_critic(self, batch, weights):
+            losses, td = super().update_critic(batch, weights)
+            log.append(("critic", td.clone()))
+            return losses, td
+
+        def update_actor(self, batch):
+            log.append(("actor",))
+            return super().update_actor(batch)
+
+    class RecordingAEP(ns["AdaptiveExploration"]):
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            aeps.append(self)
+
+        def update(self, delta):
+            log.append(("aep", delta.clone()))
+            return super().update(delta)
+
+    class RecordingDDU(ns["DynamicDelay"]):
+        def update(self, td_t):
+            interval = super().update(td_t)
+            log.append(("ddu", td_t.clone(), interval))
+            return interval
+
+    class RecordingBuffer(ns["ClusteredReplayBuffer"]):
+        def add(self, obs, act, rew, next_obs, done):  # nothing has changed the actor or sigma since it acted
+            with torch.no_grad():
+                policy = learners[0].actor(torch.as_tensor(obs, dtype=torch.float32).unsqueeze(1)).squeeze(1)
+            act = torch.as_tensor(act)
+            noise = (act - policy) / aeps[0].sigma.unsqueeze(1)  # in units of each agent's sigma
+            log.append(("act", noise[act.abs() < 1]))  # clipped actions do not show their noise
+            return super().add(obs, act, rew, next_obs, done)
+
+    ns["MATD3"], ns["AdaptiveExploration"], ns["DynamicDelay"] = RecordingLearner, RecordingAEP, RecordingDDU
+    ns["ClusteredReplayBuffer"] = RecordingBuffer
+    # sigma_max 0.5: AEP's noise is far from the schedule's 0.2, so a loop that used the schedule would show it;
+    # DDU where every TD is "stable and low" (Table 3): the interval falls from 2 to 1 at the first period
+    run_main(ns, [*FLAGS, "--total-timesteps", "600", "--aep-sigma-max", "0.5", "--ddu-period", "10", "--ddu-band", "100",
+                  "--ddu-low", "100",
+                  "--hsp-refit-every", "200", "--hsp-fit-samples", "200"], tmp_path, monkeypatch)
+    noise = torch.cat([e[1] for e in log if e[0] == "act"])
+    assert len(noise) > 2000 and abs(float(noise.mean())) < 0.1 and 0.85 < float(noise.std()) < 1.1
+    steps, current = [], None
+    for entry in (e for e in log if e[0] != "act"):
+        if entry[0] == "critic":
+            current = [entry]
+            steps.append(current)
+        else:
+            current.append(entry)
+    assert len(steps) == 600 - 64
+    intervals = []
+    for t, step in enumerate(steps, start=1):
+        kinds = [e[0] for e in step]
+        assert kinds[:3] == ["critic", "aep", "ddu"], kinds
+        td = step[0][1]  # |y - Q1| [agents, batch] of this step's critic update
+        torch.testing.assert_close(step[1][1], td.mean(1), rtol=0, atol=0)  # delta_i
+        torch.testing.assert_close(step[2][1], td.mean(1).mean(), rtol=0, atol=0)  # TD_t
+        interval = step[2][2]
+        intervals.append(interval)
+        assert kinds[3:] == (["actor"] if t % interval == 0 else []), (t, interval, kinds)
+    assert intervals[:10] == [2] * 9 + [1] and set(intervals[10:]) == {1}  # DDU changed the delay mid-run
+
+
 @pytest.mark.parametrize("script", ["maddpg.py", "matd3.py", "matd3_ahd.py"])
 def test_the_loop_stores_terminations_not_truncations(script, tmp_path, monkeypatch):
     """simple_spread only truncates (every stored done is 0); multi_robot_nav terminates on a collision
