@@ -497,8 +497,8 @@ def check_learning_starts(args) -> None:
     """After the flags of each script (theirs name the problem first): a buffer that can never start learning."""
     if args.learning_starts >= args.buffer_size:
         fail(
-            "buffer_size",
-            f"({args.buffer_size}) must exceed --learning-starts ({args.learning_starts}), or training never starts",
+            "learning_starts",
+            f"({args.learning_starts}) must be below --buffer-size ({args.buffer_size}), or training never starts",
         )
 
 

@@ -184,7 +184,7 @@ def test_every_numeric_flag_refuses_non_finite_and_out_of_range_values(script):
             message = exc.value.code
             flag = "--" + field.name.replace("_", "-")
             assert isinstance(message, str) and message.startswith("error: ") and "\n" not in message, message
-            assert flag in message, (field.name, value, message)
+            assert message.startswith(f"error: {flag} "), (field.name, value, message)  # it names the bad flag first
         validate(Args())  # the defaults pass
 
 

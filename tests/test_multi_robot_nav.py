@@ -380,11 +380,14 @@ def test_scripts_train_on_both_maps(script, env_id, tmp_path):
     run = run_dir(tmp_path)
     rows = read_eval(run)
     assert [int(r["global_step"]) for r in rows] == [150, 300] and "paper_return" not in rows[0]
-    for key in ("success_rate", "collision_rate", "arrivals", "steps"):
-        assert 0 <= float(rows[-1][key]) <= (200 if key == "steps" else 3), key
+    bounds = {"success_rate": 1, "collision_rate": 1, "arrivals": 3, "steps": 200}
+    for key, bound in bounds.items():
+        assert 0 <= float(rows[-1][key]) <= bound, key
+    assert float(rows[-1]["success_rate"]) + float(rows[-1]["collision_rate"]) <= 1  # an episode is at most one
     scalars = tb_scalars(run)
-    for tag in ("eval/success_rate", "eval/collision_rate", "eval/arrivals", "charts/success_rate"):
-        assert tag in scalars, tag
+    for key in ("success_rate", "collision_rate", "arrivals"):  # TensorBoard has eval.csv's numbers
+        assert scalars[f"eval/{key}"] == pytest.approx([float(r[key]) for r in rows], rel=1e-6), key
+    assert "charts/success_rate" in scalars
 
 
 def test_capture_video_on_the_obstacle_map(tmp_path):

@@ -111,9 +111,10 @@ def test_scripts_train_on_multigoal(script, tmp_path):
     run_script(script, ["--env-id", "simple_spread_multigoal", *TINY], tmp_path)
     run = run_dir(tmp_path)
     rows = read_eval(run)
-    assert "paper_return" not in rows[0] and float(rows[-1]["captures"]) >= 0  # eval/captures: the env's own metric
-    scalars = tb_scalars(run)
-    assert "charts/captures" in scalars and "eval/captures" in scalars
+    assert "paper_return" not in rows[0]
+    scalars = tb_scalars(run)  # eval/captures, the env's own metric: TensorBoard has eval.csv's numbers
+    assert scalars["eval/captures"] == pytest.approx([float(r["captures"]) for r in rows], rel=1e-6)
+    assert all(0 <= float(r["captures"]) <= 3 * 25 for r in rows) and "charts/captures" in scalars  # 3 goals a step
 
 
 @pytest.mark.parametrize("script", ["maddpg.py", "matd3.py", "matd3_ahd.py"])
