@@ -321,3 +321,21 @@ def test_ctrl_c_while_shutting_down_is_ignored():
     finally:
         signal.signal(signal.SIGINT, handlers[0])
         signal.signal(signal.SIGTERM, handlers[1])
+
+
+@pytest.mark.parametrize("script", sorted(CASES))
+def test_eval_only_takes_a_checkpoint_like_a_saved_model(script, tmp_path):
+    """--eval-only --load checkpoint.pt evaluates the same actors as the saved model of the same step."""
+    from helpers import TINY
+
+    env_id = CASES[script][CASES[script].index("--env-id") + 1] if "--env-id" in CASES[script] else "simple_spread_v3"
+    run_script(script, [*TINY, "--env-id", env_id, "--save-model", "--checkpoint-every", "300"], tmp_path)
+    run = run_dir(tmp_path)
+    said = {}
+    for name in ("checkpoint.pt", f"{os.path.splitext(script)[0]}.cleanrl_model"):
+        out = run_script(script, ["--eval-only", "--load", os.path.join(run, name), "--env-id", env_id,
+                                  "--eval-episodes", "2"], tmp_path).stdout
+        line = [x for x in out.splitlines() if x.startswith("2 episodes of ")]
+        assert len(line) == 1, out
+        said[name] = line[0].split(": ", 1)[1]
+    assert "team_return=" in said["checkpoint.pt"] and len(set(said.values())) == 1, said
