@@ -59,7 +59,8 @@ def test_paper_return_matches_old_mpe_reward_on_a_real_episode():
     assert matd3.paper_return("simple_spread_v3", team, 3, 25) == pytest.approx(old, abs=1e-6)
 
 
-def test_truncation_is_not_a_termination():
+def test_mpe2_episodes_truncate_at_25_steps_and_store_no_done():
+    """The env side of "truncation is not termination" (the scripts' loops: test_wiring.py)."""
     env = matd3.make_env("simple_spread_v3")
     spec = matd3.EnvSpec(env)
     rb = matd3.ReplayBuffer(100, spec, "cpu")

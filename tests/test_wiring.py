@@ -219,6 +219,29 @@ def test_is_weights_reach_the_critic_loss():
     assert all(changed)  # a different gradient step
 
 
+def test_a_new_transitions_priority_is_the_critic_updates_td():
+    """td_errors (HSP's priority of a stored transition) is the |y - Q1| that update_critic returns for the same
+    batch, computed before its gradient step, with the same target-smoothing noise."""
+    ns = load("matd3_ahd.py")
+    env = ns["make_env"]("simple_speaker_listener_v4")
+    spec = ns["EnvSpec"](env)
+    rb = ns["ReplayBuffer"](64, spec, "cpu")
+    rng = np.random.default_rng(0)
+    for _ in range(32):
+        rb.add(rng.normal(size=(spec.n, spec.obs_pad)), rng.uniform(-1, 1, (spec.n, spec.act_pad)),
+               rng.normal(size=spec.n), rng.normal(size=(spec.n, spec.obs_pad)), rng.integers(0, 2, spec.n))
+    batch = rb.get(torch.arange(32))
+    torch.manual_seed(0)
+    learner = ns["MATD3"](spec, ns["Args"](), "cpu")
+    torch.manual_seed(1)
+    priority = learner.td_errors(batch)
+    torch.manual_seed(1)
+    _, td = learner.update_critic(batch, torch.ones(32))
+    torch.testing.assert_close(priority, td, rtol=0, atol=0)
+    torch.manual_seed(1)
+    assert not torch.equal(learner.td_errors(batch), td)  # the step changed the critics: it is the pre-step TD
+
+
 def test_hsp_diagnostics_reach_tensorboard(tmp_path, monkeypatch):
     from helpers import run_dir, tb_scalars
 
