@@ -40,3 +40,12 @@ def tb_scalars(run):
     acc = EventAccumulator(run, size_guidance={"scalars": 0})
     acc.Reload()
     return {tag: [e.value for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+def tb_steps(run, tag):
+    """The steps at which a run's TensorBoard logged `tag`, in order, over all its event files."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(run, size_guidance={"scalars": 0})
+    acc.Reload()
+    return [e.step for e in acc.Scalars(tag)]

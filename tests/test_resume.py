@@ -95,6 +95,11 @@ def test_resume_without_the_buffer_refills_it(tmp_path):
     torch.save(data, ckpt)
     out = run_script("matd3_ahd.py", ["--resume", ckpt], tmp_path)
     assert "with an empty replay buffer" in out.stdout and "done: 450 steps" in out.stdout
+    # learning waits for --learning-starts (64) new transitions again: the 300th update (logged: every 100th) comes
+    # 64 + 63 steps after the resume, not 63 (236 updates were done by step 300)
+    from helpers import tb_steps
+
+    assert tb_steps(run_dir(tmp_path), "losses/td_error") == [163, 263, 427]
 
 
 def eval_in_tensorboard(run):
