@@ -519,7 +519,17 @@ def test_episode_metric_intervals_stay_in_range_and_differences_by_hand(tmp_path
     diff, (lo, hi), dof = report.welch([0.6, 0.7, 0.5], [1.0, 0.9, 0.8])
     se = math.sqrt(0.01 / 3 + 0.01 / 3)  # by hand: equal variances, dof = 4
     assert dof == pytest.approx(4.0) and hi - diff == pytest.approx(T975[4] * se)
-    assert f"| -0.30 [{lo:.2f}, {hi:.2f}] (dof 4.0) |" in section
+    assert f"| -0.300 [{lo:.3f}, {hi:.3f}] (dof 4.0) |" in section
     assert "Intervals are cut to what success_rate can be, [0, 1]." in section
+    # a difference of two rates is cut to [-1, 1]: 0.43 +- 0.93 over 3 seeds, against a constant 0
+    for seed, last in zip((1, 2, 3), (0.0, 0.0, 0.0)):
+        nav_run(tmp_path / "wide", env, "matd3", seed, [0.0] * 8 + [last, last])
+    for seed, last in zip((1, 2, 3), (0.65, 0.0, 0.65)):
+        nav_run(tmp_path / "wide", env, "matd3_ahd", seed, [0.0] * 8 + [last, last])
+    wide = report_text(tmp_path / "wide")
+    assert "| multi_robot_nav | matd3_ahd | n/a (B = 0) | +4.33" in wide  # team_return: no relative change from 0
+    wide = wide[wide.index("## Episode metrics"):wide.index("final collision_rate")]
+    mean, sd = 1.3 / 3, float(np.std([0.65, 0.0, 0.65], ddof=1))  # the other group has no spread: dof 2
+    assert f"| +0.433 [{mean - T975[2] * sd / math.sqrt(3):.3f}, 1.000] (dof 2.0) |" in wide, wide
     arrivals = text[text.index("final arrivals"):]
     assert f"| {env} | matd3 | 3 | 2.70 +- 0.30 | [{2.7 - 3 * half:.2f}, 3.00] |" in arrivals

@@ -284,31 +284,68 @@ def test_reader_of_stdout_going_away_does_not_break_the_run(tmp_path):
         assert f.read().splitlines()[-1].startswith("300,")
 
 
-def test_second_ctrl_c_aborts_cleanly(tmp_path):
-    """Ctrl-C, and once the run says it will stop, Ctrl-C again: it aborts in the middle of its step, exit 75, no
-    traceback, no half-written file; its eval.csv and its last periodic checkpoint are whole."""
+def run_with_ctrl_c_at_update(n_signals, tmp_path, monkeypatch):
+    """matd3.py's main() in this process; at its 100th critic update (global_step 163) this process gets n_signals
+    Ctrl-C's, one after the other, inside that update. Returns (exit status, what it printed with the SIGINT handler
+    in place at each print, the run folder)."""
+    import runpy
+
+    ns = runpy.run_path(os.path.join(ROOT, "matd3.py"), run_name="ctrl_c")["main"].__globals__
+    printed = []
+
+    class Learner(ns["MATD3"]):
+        calls = 0
+
+        def update_critic(self, batch, weights):
+            Learner.calls += 1
+            if Learner.calls == 100:
+                for _ in range(n_signals):
+                    os.kill(os.getpid(), signal.SIGINT)  # handled right here, before the next line
+            return super().update_critic(batch, weights)
+
+    def recording_print(*args, **kwargs):
+        printed.append((" ".join(map(str, args)), signal.getsignal(signal.SIGINT)))
+        print(*args, **kwargs)
+
+    ns["MATD3"], ns["print"] = Learner, recording_print
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "stdout", sys.stdout)  # the script wraps stdout; put it back afterwards
+    handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    flags = [*FLAGS, "--env-id", "simple_speaker_listener_v4", "--checkpoint-every", "100", "--eval-every", "150"]
+    try:
+        with pytest.raises(SystemExit) as stop:
+            ns["main"](ns["parse_args"](flags))
+    finally:
+        signal.signal(signal.SIGINT, handlers[0])
+        signal.signal(signal.SIGTERM, handlers[1])
+    return stop.value.code, printed, run_dir(tmp_path)
+
+
+def test_second_ctrl_c_aborts_mid_step(tmp_path, monkeypatch):
+    """A second Ctrl-C before the step ends aborts there: exit 75, no new checkpoint (the periodic one of step 100 is
+    whole), no temp file, eval.csv up to its last evaluation."""
     import torch
 
-    # a big batch makes a step's update far outlast a signal's delivery; 2300 is no checkpoint step, so the first
-    # Ctrl-C lands in the next step's update rather than before a checkpoint written right after the print
-    flags = [*FLAGS, "--total-timesteps", "3000", "--batch-size", "2048", "--learning-starts", "2048",
-             "--buffer-size", "4000", "--checkpoint-every", "500", "--save-model"]
-    proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "matd3.py"), *flags], cwd=tmp_path,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    for line in proc.stdout:
-        if line.startswith("step=2300"):
-            proc.send_signal(signal.SIGINT)
-        if line.startswith("stopping after this step"):  # printed (and flushed) by the first Ctrl-C's handler
-            proc.send_signal(signal.SIGINT)
-            break
-    out, err = proc.communicate(timeout=120)
-    assert proc.returncode == 75 and "Traceback" not in err and "Exception" not in err, err
-    assert "aborted at step" in out and "stopped at step" not in out, out
-    run = run_dir(tmp_path)
-    assert not glob.glob(os.path.join(run, "*.tmp")) and not glob.glob(os.path.join(run, "*", "*.tmp"))
-    assert torch.load(os.path.join(run, "checkpoint.pt"), weights_only=False)["global_step"] == 2000
+    code, printed, run = run_with_ctrl_c_at_update(2, tmp_path, monkeypatch)
+    lines = [text for text, _ in printed]
+    assert code == 75 and "aborted at step 163; logs flushed, no checkpoint" in lines, lines
+    assert not any(text.startswith("stopped at step") for text in lines)
+    assert torch.load(os.path.join(run, "checkpoint.pt"), weights_only=False)["global_step"] == 100
+    assert not glob.glob(os.path.join(run, "*.tmp"))
     with open(os.path.join(run, "eval.csv")) as f:
-        assert [line.split(",")[0] for line in f.read().splitlines()][-1] == "2300"
+        assert [line.split(",")[0] for line in f.read().splitlines()] == ["global_step", "150"]
+
+
+def test_one_ctrl_c_stops_after_the_step_with_signals_ignored_on_the_way_out(tmp_path, monkeypatch):
+    """One Ctrl-C: the step ends, its checkpoint is written, and from 'stopped at step' on (model, logs) Ctrl-C is
+    ignored."""
+    import torch
+
+    code, printed, run = run_with_ctrl_c_at_update(1, tmp_path, monkeypatch)
+    handler = {text.split(";")[0]: h for text, h in printed}
+    assert code == 75 and "stopped at step 164" in handler, printed
+    assert handler["stopped at step 164"] == signal.SIG_IGN  # the loop called shutting_down() before it
+    assert torch.load(os.path.join(run, "checkpoint.pt"), weights_only=False)["global_step"] == 164
 
 
 def test_ctrl_c_while_shutting_down_is_ignored():

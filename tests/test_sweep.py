@@ -95,32 +95,67 @@ def test_a_run_finished_by_another_sweep_meanwhile_is_not_started_again(tmp_path
     assert planned[0].skipped == "finished by another sweep meanwhile"
 
 
-def test_a_full_disk_while_publishing_loses_nothing(tmp_path, capsys, monkeypatch):
-    """The copy to the out folder fails (ENOSPC): the sweep says so in one line and exits 1, nothing is marked
-    finished, the half copy is gone, and a rerun publishes the run from its scratch folder without training it."""
+@pytest.mark.parametrize("where", ["copy", "copy, file by file", "mechanisms.csv"])
+def test_a_full_disk_while_publishing_loses_nothing(where, tmp_path, capsys, monkeypatch):
+    """Publishing fails (ENOSPC) in the copy, in copytree's per-file form, or after it: the sweep says so in one line
+    and exits 1, nothing is marked finished, the half copy is gone, and a rerun publishes the run from its scratch
+    folder without training it."""
     import errno
     import shutil
 
     scratch = ["--scratch", str(tmp_path / "scratch")]
     path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1])
-    real_copytree = shutil.copytree
+    real_copytree, real_extract = shutil.copytree, sweep.extract_mechanisms
+    full = OSError(errno.ENOSPC, "No space left on device")
 
     def full_disk(src, dst, *args, **kw):
         real_copytree(src, dst, *args, **kw)  # it lands (copytree recurses through this name), then the disk is full
         if str(dst).endswith(".publishing"):
-            raise OSError(errno.ENOSPC, "No space left on device")
+            if where == "copy":
+                raise full
+            raise shutil.Error([(f"{src}/f{k}", f"{dst}/f{k}", str(full)) for k in range(3)])
 
-    monkeypatch.setattr(sweep.shutil, "copytree", full_disk)
+    def extract_then_full(run_dir):
+        real_extract(run_dir)
+        raise full
+
+    if where == "mechanisms.csv":
+        monkeypatch.setattr(sweep, "extract_mechanisms", extract_then_full)
+    else:
+        monkeypatch.setattr(sweep.shutil, "copytree", full_disk)
     assert sweep.main([path, "--workers", "1", *scratch]) == 1
     out = capsys.readouterr().out
-    assert "FAILED (could not be published to" in out and "No space left on device" in out and "rerun" in out
+    failed = [line for line in out.splitlines() if "FAILED" in line]
+    assert len(failed) == 1 and "FAILED (could not be published to" in failed[0], out
+    assert "No space left on device" in failed[0] and "rerun" in failed[0], failed
+    if where == "copy, file by file":
+        assert "and 2 more file(s)" in failed[0] and "/f1" not in failed[0]  # one reason, not every file
     seed1 = tmp_path / "out" / ENV / "matd3" / "seed1"
     assert not seed1.exists() and not os.path.exists(str(seed1) + ".publishing")
     monkeypatch.setattr(sweep.shutil, "copytree", real_copytree)
+    monkeypatch.setattr(sweep, "extract_mechanisms", real_extract)
     work = glob.glob(str(tmp_path / "scratch" / ENV / "matd3" / "seed1-*"))[0]
     trained = eval_csv(work)
     assert sweep.main([path, "--workers", "1", *scratch]) == 0
     assert (seed1 / "DONE").exists() and eval_csv(seed1) == trained  # published as trained, no row added
+
+
+def test_a_lock_held_for_an_instant_does_not_skip_the_run(tmp_path):
+    """Another sweep's held_elsewhere() probe takes a run's lock for an instant: start() tries again."""
+    import fcntl
+    import threading
+
+    path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1])
+    run = sweep.plan(sweep.load_sweep(path), str(tmp_path / "out"), str(tmp_path / "scratch"))[0]
+    os.makedirs(run.work_dir)
+    held = open(os.path.join(run.work_dir, ".lock"), "w")
+    fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    threading.Timer(0.1, held.close).start()  # the probe lets go after 0.1 s
+    proc = sweep.start(run, 100)
+    assert proc is not None and run.skipped is None
+    assert proc.wait(timeout=120) == 0
+    run.lock.close()
+    run.log.close()
 
 
 def test_progress_counts_runs_that_another_sweep_is_training(tmp_path, capsys):

@@ -324,8 +324,10 @@ def relative_improvement(a, b):
     Interval: Welch's interval of mean a - mean b divided by |mean b| (B's own uncertainty in the
     denominator ignored); with >= 10 runs in both groups a two-sample percentile bootstrap."""
     a, b = np.asarray(a, float), np.asarray(b, float)
-    scale = 100.0 / abs(b.mean())
     diff, ci, method, _ = difference(a, b)
+    if b.mean() == 0:  # no relative change from a zero baseline
+        return float("nan"), NAN_CI, method
+    scale = 100.0 / abs(b.mean())
     if method == "bootstrap":
         ci = two_sample_bootstrap(a, b, lambda x, y, axis=-1: 100.0 * (x.mean(axis) - y.mean(axis)) / np.abs(y.mean(axis)))
     elif method == "welch":
@@ -490,7 +492,8 @@ def improvement_table(table, scale, baselines=BASELINES):
                 diff, diff_ci, _, dof = difference(a, b)
                 methods.add(method)
                 dof_text = f" (dof {dof:.1f})" if method == "welch" and np.isfinite(dof) else ""
-                cells += [f"{point:+.1f}% {fmt_ci(rel_ci, 1)}", f"{diff:+.2f} {fmt_ci(diff_ci)}{dof_text}"]
+                rel = f"{point:+.1f}% {fmt_ci(rel_ci, 1)}" if np.isfinite(point) else "n/a (B = 0)"
+                cells += [rel, f"{diff:+.2f} {fmt_ci(diff_ci)}{dof_text}"]
             else:
                 cells += ["", ""]
         if any(cells):
@@ -613,7 +616,10 @@ def curve_figure(runs, scale, path, references=None, smooth=1):
             (line,) = ax.plot(steps, data.mean(0), label=f"{label} ({plural(len(seeds), 'seed')})")
             counts.append(len(seeds))
             if len(seeds) > 1:
-                ax.fill_between(steps, *curve_band(data), color=line.get_color(), alpha=0.2)
+                low, high = curve_band(data)
+                if scale in METRIC_RANGE:  # a band, like a table's interval, stays within what the metric can be
+                    low, high = np.clip(low, *METRIC_RANGE[scale]), np.clip(high, *METRIC_RANGE[scale])
+                ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.2)
         for k, (name, value) in enumerate(sorted((references or {}).get(env, {}).items())):
             ax.axhline(value, color="gray", ls=("--", ":", "-.")[k % 3], lw=1, label=name)
         finish(ax, env, "env steps", scale)
@@ -689,8 +695,11 @@ def episode_metrics_report(runs, out, baselines=BASELINES):
                 if (env, base) in table and base != label:
                     diff, ci, method, dof = difference(m["final"]["values"], table[(env, base)]["final"]["values"])
                     methods.add(method)
+                    span = high - low  # a difference of two values in [low, high] lies in [-span, span]
+                    if np.all(np.isfinite(ci)):
+                        ci = (max(ci[0], -span), min(ci[1], span))
                     dof_text = f" (dof {dof:.1f})" if method == "welch" and np.isfinite(dof) else ""
-                    cells.append(f" {diff:+.2f} {fmt_ci(ci)}{dof_text} |")
+                    cells.append(f" {diff:+.3f} {fmt_ci(ci, 3)}{dof_text} |")  # 3 decimals: means differ by 0.005
                 else:
                     cells.append("  |")
             lines.append(f"| {env} | {label} | {stat_cells(m['final'])} |" + "".join(cells)
@@ -1097,6 +1106,7 @@ def hsp_share_figure(env, label, seed, series, path):
     top.set_title(f"{env} / {label} / {seed}: HSP cluster shares\nred: a cluster under {100 * SMALL_CLUSTER_FRAC:g}% "
                   f"of the data holds over {100 * LARGE_SHARE:g}% of the batch", fontsize=10)
     bottom.set_xlabel("env steps")
+    top.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))  # as save() does for the labelled bottom axis
     top.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
     save(fig, path)
 

@@ -223,15 +223,25 @@ def extract_mechanisms(run_dir):
 
 
 def publish(run, seconds):
-    """Copy a finished scratch run to its out folder (no checkpoints), then mechanisms.csv, then DONE."""
+    """Copy a finished scratch run beside its out folder (no checkpoints), add mechanisms.csv and last DONE, then
+    rename the copy into place: the out folder never holds a DONE without everything before it."""
     tmp = run.out_dir + ".publishing"
     shutil.rmtree(tmp, ignore_errors=True)
     shutil.copytree(run.work_dir, tmp, ignore=shutil.ignore_patterns("checkpoint.pt*", ".lock", "*.tmp"))
     extract_mechanisms(tmp)
+    with open(os.path.join(tmp, "DONE"), "w") as f:
+        f.write(f"{seconds:.0f} s, {run.total} steps\n")
     shutil.rmtree(run.out_dir, ignore_errors=True)
     os.replace(tmp, run.out_dir)
-    with open(os.path.join(run.out_dir, "DONE"), "w") as f:
-        f.write(f"{seconds:.0f} s, {run.total} steps\n")
+
+
+def why(error):
+    """One line for a failed copy: copytree's shutil.Error lists every file that failed; say the first."""
+    if isinstance(error, shutil.Error) and error.args and isinstance(error.args[0], list) and error.args[0]:
+        failures = error.args[0]
+        more = f" and {len(failures) - 1} more file(s)" if len(failures) > 1 else ""
+        return f"{failures[0][2]}{more}"
+    return error.strerror or str(error)
 
 
 def measured_rate(out_dirs):
@@ -327,9 +337,13 @@ def start(run, checkpoint_every):
     the run or has finished it since this one planned (two sweeps may share a sweep file); run.skipped says which."""
     os.makedirs(run.work_dir, exist_ok=True)
     lock = open(os.path.join(run.work_dir, ".lock"), "w")
-    try:
-        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
+    for attempt in range(5):  # a few tries: another sweep's held_elsewhere() holds the lock for an instant
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            break
+        except OSError:
+            time.sleep(0.05)
+    else:
         lock.close()
         run.skipped = "its scratch folder is in use by another sweep"
         return None
@@ -391,9 +405,9 @@ def finish(run):
         try:
             publish(run, total_seconds)
             state = "done"
-        except OSError as e:  # a full disk, say: the finished run stays whole in its scratch folder
+        except (OSError, shutil.Error) as e:  # a full disk, say: the finished run stays whole in its scratch folder
             shutil.rmtree(run.out_dir + ".publishing", ignore_errors=True)
-            run.failure = (f"could not be published to {run.out_dir} ({e.strerror or e}); it is complete in "
+            run.failure = (f"could not be published to {run.out_dir} ({why(e)}); it is complete in "
                            f"{run.work_dir}: rerun the sweep to publish it")
             state = "failed"
     else:
@@ -527,7 +541,7 @@ def run_all(runs, todo, out, rates, cli):
         for run in [r for r in running if r.proc.poll() is not None]:
             running.remove(run)
             state = finish(run)
-            done += state == "done"
+            done = sum(r.finished() for r in runs)  # with the runs another sweep finished meanwhile
             if state == "failed":
                 failed.append(run)
             rates = known_rates(out) or rates
@@ -541,6 +555,7 @@ def run_all(runs, todo, out, rates, cli):
                 status = f"{done} done, {len(running)} running, {text}; {eta_text(left, rates, workers)}"
             print(f"{run.name} {what} in {(time.time() - run.started) / 60:.1f} min; {status}", flush=True)
     if interrupt.signals:
+        done = sum(r.finished() for r in runs)  # with the runs another sweep finished meanwhile
         print(f"sweep interrupted after {(time.time() - t0) / 60:.1f} min: {done} done, {len(runs) - done} unfinished "
               "(checkpoints kept); rerun the same command to resume them", flush=True)
         return interrupt.status()
