@@ -26,6 +26,22 @@ def copy_into_reference(batched, ref):
                     lin.bias.copy_(layer.bias[member, 0, :d_out])
 
 
+def random_transitions(module, env, spec, n=300):
+    """A replay buffer of the script `module` holding n transitions of uniform random actions (seeded)."""
+    rb = module.ReplayBuffer(512, spec, "cpu")
+    obs, _ = env.reset(seed=0)
+    gen = torch.Generator().manual_seed(1)
+    for _ in range(n):
+        act = torch.zeros(spec.n, spec.act_pad)
+        for i, d in enumerate(spec.act_dims):
+            act[i, :d] = torch.rand(d, generator=gen) * 2 - 1
+        next_obs, rew, term, _, _ = env.step(spec.env_actions(act.numpy()))
+        rb.add(spec.obs_array(obs), act.numpy(), [rew[a] for a in spec.agents], spec.obs_array(next_obs),
+               [term[a] for a in spec.agents])
+        obs = next_obs if env.agents else env.reset()[0]
+    return rb
+
+
 def assert_same(batched, ref, atol):
     n = ref.spec.n
     for i in range(n):
@@ -53,17 +69,7 @@ def test_batched_matd3_equals_per_agent_networks(env_id):
     copy_into_reference(batched, ref)
     assert_same(batched, ref, atol=0)
     before = [p.detach().clone() for p in batched.actor_params + batched.qf_params]
-    rb = matd3.ReplayBuffer(512, spec, "cpu")
-    obs, _ = env.reset(seed=0)
-    gen = torch.Generator().manual_seed(1)
-    for _ in range(300):
-        act = torch.zeros(spec.n, spec.act_pad)
-        for i, d in enumerate(spec.act_dims):
-            act[i, :d] = torch.rand(d, generator=gen) * 2 - 1
-        next_obs, rew, term, _, _ = env.step(spec.env_actions(act.numpy()))
-        rb.add(spec.obs_array(obs), act.numpy(), [rew[a] for a in spec.agents], spec.obs_array(next_obs),
-               [term[a] for a in spec.agents])
-        obs = next_obs if env.agents else env.reset()[0]
+    rb = random_transitions(matd3, env, spec)
     for step in range(1, 7):
         batch, weights, _ = rb.sample(256)  # uniform replay: unit IS weights
         batched.update_critic(batch, weights)
@@ -149,17 +155,7 @@ def test_batched_maddpg_equals_per_agent_networks(env_id):
                 lin.weight.copy_(layer.weight[member, :d_in, :d_out].T)
                 lin.bias.copy_(layer.bias[member, 0, :d_out])
     before = [p.detach().clone() for p in batched.actor_params + batched.qf_params]
-    rb = maddpg.ReplayBuffer(512, spec, "cpu")
-    obs, _ = env.reset(seed=0)
-    gen = torch.Generator().manual_seed(1)
-    for _ in range(300):
-        act = torch.zeros(spec.n, spec.act_pad)
-        for i, d in enumerate(spec.act_dims):
-            act[i, :d] = torch.rand(d, generator=gen) * 2 - 1
-        next_obs, rew, term, _, _ = env.step(spec.env_actions(act.numpy()))
-        rb.add(spec.obs_array(obs), act.numpy(), [rew[a] for a in spec.agents], spec.obs_array(next_obs),
-               [term[a] for a in spec.agents])
-        obs = next_obs if env.agents else env.reset()[0]
+    rb = random_transitions(maddpg, env, spec)
     for _ in range(6):
         batch, weights, _ = rb.sample(256)  # uniform replay: unit IS weights
         batched.update_critic(batch, weights)
