@@ -252,7 +252,7 @@ def test_raised_budget_extends_finished_runs(tmp_path, capsys):
     flags = json.loads((seed1 / "flags.json").read_text())  # the published command states the budget it reached
     command = flags["command"]
     assert command[command.index("--total-timesteps") + 1] == "450"
-    assert flags["extended"] == [{"from_total": 300, "to_total": 450, "at_step": 300}]
+    assert flags["budget_changes"] == [{"from_total": 300, "to_total": 450, "at_step": 300}]
     fresh = write_sweep(tmp_path / "fresh.json", tmp_path / "fresh", [1], longer)
     capsys.readouterr()
     assert sweep.main([fresh, "--scratch", str(tmp_path / "s2"), "--dry-run"]) == 0

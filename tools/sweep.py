@@ -374,7 +374,8 @@ def start(run, checkpoint_every):
 
 
 def record_budget(work_dir, total, step):
-    """An extended run's flags.json: its command gets the new budget, and "extended" says from what, at which step."""
+    """A resumed run whose budget changed: its flags.json command gets the new budget, and "budget_changes" lists
+    each change (from what, to what, at which step; a sweep file may raise a budget or cut it)."""
     path = os.path.join(work_dir, "flags.json")
     try:
         with open(path) as f:
@@ -387,7 +388,7 @@ def record_budget(work_dir, total, step):
     if old == total:
         return
     command[i + 1] = str(total)
-    flags.setdefault("extended", []).append({"from_total": old, "to_total": total, "at_step": step})
+    flags.setdefault("budget_changes", []).append({"from_total": old, "to_total": total, "at_step": step})
     with open(path + ".tmp", "w") as f:
         json.dump(flags, f, indent=1)
     os.replace(path + ".tmp", path)
