@@ -178,6 +178,25 @@ def test_progress_counts_runs_that_another_sweep_is_training(tmp_path, capsys):
     assert not sweep.held_elsewhere(runs[0])  # released
 
 
+def test_last_line_counts_the_runs_left_to_another_sweep(tmp_path, capsys):
+    """A sweep that trained its share while another sweep still trains a run says so in its last line (and exits 0,
+    so a chain of sweep files goes on); it does not call the file finished."""
+    import fcntl
+
+    scratch = str(tmp_path / "scratch")
+    path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1, 2])
+    runs = sweep.plan(sweep.load_sweep(path), str(tmp_path / "out"), scratch)
+    os.makedirs(runs[0].work_dir)
+    with open(os.path.join(runs[0].work_dir, ".lock"), "w") as held:  # the other sweep, training seed 1
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        capsys.readouterr()
+        assert sweep.main([path, "--scratch", scratch]) == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert runs[1].finished() and not runs[0].finished()
+    assert last.startswith("sweep done with its share in ") and last.endswith(
+        "0 failed; 1 unfinished (1 of them training in another sweep)"), last
+
+
 def test_eta_counts_what_a_running_run_has_done(tmp_path):
     """A running run's remaining steps start from its latest evaluation, not from where it was started."""
     path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1], LONG)  # 900 steps

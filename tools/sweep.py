@@ -560,7 +560,14 @@ def run_all(runs, todo, out, rates, cli):
         print(f"sweep interrupted after {(time.time() - t0) / 60:.1f} min: {done} done, {len(runs) - done} unfinished "
               "(checkpoints kept); rerun the same command to resume them", flush=True)
         return interrupt.status()
-    print(f"sweep finished in {(time.time() - t0) / 60:.1f} min; {len(failed)} failed", flush=True)
+    minutes = (time.time() - t0) / 60
+    unfinished = [r for r in runs if not r.finished() and r not in failed]  # skipped: another sweep holds them
+    if not unfinished:
+        print(f"sweep finished in {minutes:.1f} min; {len(failed)} failed", flush=True)
+    else:
+        elsewhere = sum(held_elsewhere(r) for r in unfinished)
+        print(f"sweep done with its share in {minutes:.1f} min; {len(failed)} failed; {len(unfinished)} unfinished "
+              f"({elsewhere} of them training in another sweep)", flush=True)
     return 1 if failed else 0
 
 
