@@ -1,5 +1,6 @@
 """The sweep runner (tools/sweep.py): finished means the whole budget; interrupts keep checkpoints;
 reruns resume and extend runs to the same numbers as uninterrupted ones."""
+import contextlib
 import glob
 import json
 import os
@@ -158,17 +159,29 @@ def test_a_lock_held_for_an_instant_does_not_skip_the_run(tmp_path):
     run.log.close()
 
 
+def two_seed_sweep(tmp_path):
+    """A sweep file of seeds 1 and 2, its scratch folder and its planned runs."""
+    scratch = str(tmp_path / "scratch")
+    path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1, 2])
+    return path, scratch, sweep.plan(sweep.load_sweep(path), str(tmp_path / "out"), scratch)
+
+
+@contextlib.contextmanager
+def held_by_another_sweep(run):
+    """Hold run's scratch-folder lock the way another sweep training it does."""
+    import fcntl
+
+    os.makedirs(run.work_dir, exist_ok=True)
+    with open(os.path.join(run.work_dir, ".lock"), "w") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        yield
+
+
 def test_progress_counts_runs_that_another_sweep_is_training(tmp_path, capsys):
     """A second sweep on the same file sees the run the first one holds as running elsewhere, and its ETA counts
     that sweep's worker beside its own."""
-    import fcntl
-
-    scratch = str(tmp_path / "scratch")
-    path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1, 2])
-    runs = sweep.plan(sweep.load_sweep(path), str(tmp_path / "out"), scratch)
-    os.makedirs(runs[0].work_dir)
-    with open(os.path.join(runs[0].work_dir, ".lock"), "w") as held:  # the other sweep, training seed 1
-        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    path, scratch, runs = two_seed_sweep(tmp_path)
+    with held_by_another_sweep(runs[0]):  # the other sweep, training seed 1
         assert sweep.held_elsewhere(runs[0]) and not sweep.held_elsewhere(runs[1])
         text, left, workers = sweep.left_text(runs, 1)
         assert text == "2 left, 1 of them running in another sweep" and workers == 2
@@ -181,14 +194,8 @@ def test_progress_counts_runs_that_another_sweep_is_training(tmp_path, capsys):
 def test_last_line_counts_the_runs_left_to_another_sweep(tmp_path, capsys):
     """A sweep that trained its share while another sweep still trains a run says so in its last line (and exits 0,
     so a chain of sweep files goes on); it does not call the file finished."""
-    import fcntl
-
-    scratch = str(tmp_path / "scratch")
-    path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1, 2])
-    runs = sweep.plan(sweep.load_sweep(path), str(tmp_path / "out"), scratch)
-    os.makedirs(runs[0].work_dir)
-    with open(os.path.join(runs[0].work_dir, ".lock"), "w") as held:  # the other sweep, training seed 1
-        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    path, scratch, runs = two_seed_sweep(tmp_path)
+    with held_by_another_sweep(runs[0]):  # the other sweep, training seed 1
         capsys.readouterr()
         assert sweep.main([path, "--scratch", scratch]) == 0
     last = capsys.readouterr().out.strip().splitlines()[-1]
