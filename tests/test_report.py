@@ -304,6 +304,10 @@ def test_hsp_section_and_figures_on_a_synthetic_sweep(tmp_path):
     assert ("- seed1: 1 window, 4 of 19 logged steps (21.1%): steps 800-1100 (4 logs; up to 0.30 of the batch, "
             "cluster of 0.50% of the data)") in section
     assert "- seed2: none" in section
+    # where the seeds' numbers come from different places, the note says which seed's come from where
+    assert ("Diagnostics: recomputed from hsp/priority_cluster<k> and hsp/size_cluster<k> (the run logged none): seed1; "
+            "logged where the run logged them, else recomputed: seed2; BETA") in section
+    assert "Diagnostics: recomputed from hsp/priority_cluster<k> and hsp/size_cluster<k> (the run logged none); BETA" in section
     assert "BETA (--hsp-size-exponent) 1, phi 0.5" in section and "How each number is computed." in section
     for fig in ("hsp_diagnostics.png", f"hsp_batch_share_{env}_matd3_ahd_seed1.png", f"hsp_batch_share_{env}_matd3_beta1_seed1.png"):
         assert f"]({fig})" in section

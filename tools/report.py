@@ -989,7 +989,10 @@ def hsp_section(hsp, figures):
     for (env, label), found in hsp.items():
         seeds = [seed for seed, _ in found]
         summaries = [hsp_summary(series) for _, series in found]
-        sources = sorted({src for _, series in found for src in series["source"].values()})
+        by_source = defaultdict(list)  # where each seed's numbers come from: "logged" | "recomputed" | "mixed"
+        for seed, series in found:
+            kinds = set(series["source"].values())
+            by_source[kinds.pop() if len(kinds) == 1 else "mixed"].append(seed)
         params = sorted({(series["beta"], series["phi"]) for _, series in found})
         lines += [f"### {env} / {label}", "",
                   "| statistic over the run | mean over seeds | " + " | ".join(seeds) + " |",
@@ -1004,7 +1007,11 @@ def hsp_section(hsp, figures):
             lines.append(f"- {seed}: {fmt_windows(small_cluster_windows(series), series)}")
         origin = {"logged": "logged by the run (hsp/<name>)", "mixed": "logged where the run logged them, else recomputed",
                   "recomputed": "recomputed from hsp/priority_cluster<k> and hsp/size_cluster<k> (the run logged none)"}
-        lines += ["", "Diagnostics: " + "; ".join(origin[s] for s in sources) + "; "
+        if len(by_source) == 1:
+            where = origin[next(iter(by_source))]
+        else:
+            where = "; ".join(f"{origin[src]}: {', '.join(seeds)}" for src, seeds in sorted(by_source.items(), reverse=True))
+        lines += ["", "Diagnostics: " + where + "; "
                   + "; ".join(f"BETA (--hsp-size-exponent) {b:g}, phi {p:g}" for b, p in params) + "."]
         if (env, label) in figures:
             seed, name = figures[(env, label)]
