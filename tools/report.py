@@ -1010,7 +1010,7 @@ def hsp_section(hsp, figures):
         if len(by_source) == 1:
             where = origin[next(iter(by_source))]
         else:
-            where = "; ".join(f"{origin[src]}: {', '.join(seeds)}" for src, seeds in sorted(by_source.items(), reverse=True))
+            where = "; ".join(f"{origin[src]}: {', '.join(names)}" for src, names in sorted(by_source.items(), reverse=True))
         lines += ["", "Diagnostics: " + where + "; "
                   + "; ".join(f"BETA (--hsp-size-exponent) {b:g}, phi {p:g}" for b, p in params) + "."]
         if (env, label) in figures:
