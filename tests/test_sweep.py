@@ -294,7 +294,9 @@ def test_raised_budget_extends_finished_runs(tmp_path, capsys):
 
 def test_bad_sweep_flags(tmp_path):
     path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1])
-    for argv, expected in ((["--workers", "0"], "--workers"), (["--checkpoint-every", "0"], "--checkpoint-every")):
+    for argv, expected in ((["--workers", "0"], "--workers"), (["--checkpoint-every", "0"], "--checkpoint-every"),
+                           (["--stop-after", "0"], "--stop-after"), (["--stop-after", "nan"], "--stop-after"),
+                           (["--stop-after", "5", "--backend", "slurm"], "--stop-after")):
         with pytest.raises(SystemExit, match=expected):
             sweep.main([path, *argv])
 
@@ -325,3 +327,48 @@ def test_committed_sweep_files_are_valid(path, tmp_path):
         check = subprocess.run([sys.executable, "-c", PARSE_ONLY, script, *cmd[1:], *sweep_def["flags"]],
                                capture_output=True, text=True, timeout=120)
         assert check.returncode == 0, (cmd, check.stderr)
+
+
+def test_stop_after_starts_only_the_runs_that_fit(tmp_path, capsys):
+    """--stop-after: a run the measured speed says cannot finish in the time left is not started (a machine whose
+    scratch folder dies with its time limit would lose it), and the sweep says so; with time enough it runs."""
+    first = write_sweep(tmp_path / "first.json", tmp_path / "first", [1])
+    assert sweep.main([first, "--scratch", str(tmp_path / "s1")]) == 0  # a measured speed, borrowed by its sibling
+    path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1, 2])
+    scratch = ["--scratch", str(tmp_path / "s")]
+    capsys.readouterr()
+    assert sweep.main([path, *scratch, "--dry-run"]) == 0
+    assert ", about 0 min (scratch" in capsys.readouterr().out  # the dry run tells each run's predicted time
+    assert sweep.main([path, *scratch, "--stop-after", "0.001"]) == 0  # 0.06 s: no 300-step run fits
+    out = capsys.readouterr().out
+    assert out.count("min left before --stop-after; left for a later sweep") == 2, out
+    assert out.strip().splitlines()[-1].startswith("sweep stopped by --stop-after 0.001 after ")
+    assert "0 done, 0 failed, 2 unfinished; rerun to go on" in out
+    assert not glob.glob(str(tmp_path / "s" / "*" / "*" / "*" / "runs"))  # nothing was started
+    assert sweep.main([path, *scratch, "--stop-after", "60"]) == 0
+    assert "sweep finished in" in capsys.readouterr().out
+    assert all(r.finished() for r in sweep.plan(sweep.load_sweep(path), str(tmp_path / "out"), str(tmp_path / "s")))
+
+
+def test_stop_after_stops_a_running_training_with_its_checkpoint(tmp_path, capsys, monkeypatch):
+    """At --stop-after's end a training still running is stopped the way Ctrl-C stops it: checkpoint, no DONE;
+    the exit status is the scripts' "stopped early" and a rerun resumes it. The clock jumps past the deadline once
+    the training has evaluated at step 450, so that the test does not depend on the machine's speed."""
+    path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1], LONG)  # no measured speed: it is started
+    scratch = tmp_path / "s"
+    real = time.time
+
+    def clock():
+        log = glob.glob(str(scratch / ENV / "matd3" / "seed1-*" / "stdout.log"))
+        return real() + (1e6 if log and "step=450" in open(log[0]).read() else 0)
+
+    monkeypatch.setattr(sweep.time, "time", clock)
+    assert sweep.main([path, "--scratch", str(scratch), "--checkpoint-every", "300", "--stop-after", "30"]) == 75
+    out = capsys.readouterr().out
+    assert "30 min of --stop-after are up" in out and "seed1 stopped (checkpoint kept)" in out
+    assert "0 done, 0 failed, 1 unfinished (the stopped ones kept their checkpoints)" in out
+    log = glob.glob(str(scratch / ENV / "matd3" / "seed1-*" / "stdout.log"))[0]
+    assert "stopped at step" in open(log).read() and processes_mentioning(os.path.dirname(log)) == []
+    monkeypatch.setattr(sweep.time, "time", real)
+    assert sweep.main([path, "--scratch", str(scratch), "--checkpoint-every", "300"]) == 0
+    assert "resuming" in open(log).read() and (tmp_path / "out" / ENV / "matd3" / "seed1" / "DONE").exists()

@@ -35,6 +35,13 @@ with status 75, "stopped early"), the sweep waits for them and exits non-zero; r
 to go on. A second Ctrl-C aborts the trainings without a checkpoint (they resume from their last
 periodic one). Every run uses `--threads 1`.
 
+A machine lent for a while (a laptop until morning, a cloud or session time limit): `--stop-after MIN`
+starts only the runs that the measured speed (steps/s of the finished runs of the same env id and
+label, stage 1's for a new stage) says will finish within MIN minutes of the sweep's start, with a
+10% margin; a run that would not fit is left for a later sweep and a shorter one goes first. At MIN
+minutes a training still running is stopped as by Ctrl-C, with its checkpoint. Where a machine's
+scratch folder does not outlive the time limit, this is what keeps a long run from being lost.
+
 On a Slurm cluster, the same sweep file with one flag (`--backend local`, the default, is the above):
 
     python tools/sweep.py sweeps/paper_first.json --backend slurm --partition cpu --time-limit 240
@@ -299,6 +306,24 @@ def left_text(queue, workers):
     return text, left, workers + len(elsewhere)
 
 
+TIME_MARGIN = 1.1  # --stop-after: a run starts only if its predicted minutes times this fit in the time left
+
+
+def predicted_seconds(run, rates):
+    """Seconds the run still needs at the measured speed of its (env id, label), or the mean of all measured speeds
+    where it has none; None where nothing was measured yet."""
+    if not rates:
+        return None
+    rate = rates.get((run.env_id, run.label), sum(rates.values()) / len(rates))
+    return (run.total - progress(run)) / rate
+
+
+def fits(run, rates, seconds_left):
+    """Whether the run is predicted to finish in seconds_left (an unknown speed fits: nothing to judge it by)."""
+    need = predicted_seconds(run, rates)
+    return need is None or need * TIME_MARGIN <= seconds_left
+
+
 def eta_text(runs_left, rates, workers):
     """Total ETA of the runs left (with the steps each still needs) from the measured steps/s."""
     if not runs_left:
@@ -430,6 +455,9 @@ def main(argv=None):
     parser.add_argument("--scratch", default=None, help="where runs train and keep checkpoints (default: "
                         f"{default_scratch()}); with --backend slurm on a filesystem every node sees")
     parser.add_argument("--checkpoint-every", type=int, default=10_000, help="env steps between a run's checkpoints")
+    parser.add_argument("--stop-after", type=float, default=None, metavar="MIN",
+                        help="local backend: start only runs predicted to finish within MIN minutes (from the measured "
+                        "speed, 10%% margin); at MIN minutes stop the running ones with their checkpoints")
     parser.add_argument("--dry-run", action="store_true",
                         help="print what would run (or be submitted), and from which step, and exit")
     parser.add_argument("--backend", choices=["local", "slurm"], default="local",
@@ -459,6 +487,10 @@ def main(argv=None):
         sys.exit("error: --workers must be at least 1")
     if cli.checkpoint_every < 1:
         sys.exit("error: --checkpoint-every must be at least 1")
+    if cli.stop_after is not None and not cli.stop_after > 0:  # also NaN
+        sys.exit("error: --stop-after must be a positive number of minutes")
+    if cli.stop_after is not None and cli.backend == "slurm":
+        sys.exit("error: --stop-after is for the local backend; with --backend slurm use --time-limit")
     if cli.backend == "slurm":
         check_slurm_flags(cli)
     elif cli.status or cli.partition or cli.time_limit or cli.mem_per_run or cli.max_concurrent or cli.sbatch_arg \
@@ -492,7 +524,9 @@ def main(argv=None):
           f"{eta_text(left, rates, workers)} with {cli.workers} worker(s)", flush=True)
     if cli.dry_run:
         for r in todo:
-            print(f"{r.name}: {how_it_starts(r)} (scratch {r.work_dir})")
+            need = predicted_seconds(r, rates)
+            about = f", about {need / 60:.0f} min" if need is not None else ""
+            print(f"{r.name}: {how_it_starts(r)}{about} (scratch {r.work_dir})")
         return 0
     os.makedirs(out, exist_ok=True)
     record_sweep_file(cli.sweep, out, runs)
@@ -527,9 +561,17 @@ def run_all(runs, todo, out, rates, cli):
     """Run `todo` with cli.workers processes; print progress; returns the exit status."""
     interrupt = Interrupt()
     queue, running, failed, done, t0 = list(todo), [], [], len(runs) - len(todo), time.time()
+    deadline = t0 + cli.stop_after * 60 if cli.stop_after is not None else None
+    no_time, timed_out = [], False  # --stop-after: the runs left for a later sweep; whether it stopped trainings
     while queue or running:
-        while queue and len(running) < cli.workers and not interrupt.signals:
+        while queue and len(running) < cli.workers and not interrupt.signals and not timed_out:
             run = queue.pop(0)
+            if deadline is not None and not fits(run, rates, deadline - time.time()):
+                no_time.append(run)
+                print(f"{run.name}: needs about {predicted_seconds(run, rates) / 60:.0f} min, "
+                      f"{max(0, deadline - time.time()) / 60:.0f} min left before --stop-after; "
+                      "left for a later sweep", flush=True)
+                continue
             proc = start(run, cli.checkpoint_every)
             if proc is None:
                 print(f"{run.name}: {run.skipped}; skipped", flush=True)
@@ -538,6 +580,13 @@ def run_all(runs, todo, out, rates, cli):
             running.append(run)
         if interrupt.signals:
             queue = []
+        if deadline is not None and not timed_out and running and time.time() >= deadline:
+            timed_out = True  # --stop-after: the trainings still running write their checkpoints and stop
+            print(f"\nsweep: {cli.stop_after:g} min of --stop-after are up; the running trainings write their "
+                  "checkpoints", flush=True)
+            for run in running:
+                if run.proc.poll() is None:
+                    run.proc.send_signal(signal.SIGTERM)
         time.sleep(0.2)
         for run in [r for r in running if r.proc.poll() is not None]:
             running.remove(run)
@@ -548,7 +597,7 @@ def run_all(runs, todo, out, rates, cli):
             rates = known_rates(out) or rates
             what = {"done": "done", "stopped": "stopped (checkpoint kept)",
                     "failed": f"FAILED ({run.failure})"}[state]
-            if interrupt.signals:
+            if interrupt.signals or timed_out:
                 status = f"{done} done, {len(running)} still stopping"
             else:
                 text, left, workers = left_text(queue, cli.workers)
@@ -561,6 +610,13 @@ def run_all(runs, todo, out, rates, cli):
               "(checkpoints kept); rerun the same command to resume them", flush=True)
         return interrupt.status()
     minutes = (time.time() - t0) / 60
+    if timed_out or no_time:
+        done = sum(r.finished() for r in runs)
+        print(f"sweep stopped by --stop-after {cli.stop_after:g} after {minutes:.1f} min: {done} done, "
+              f"{len(failed)} failed, {len(runs) - done - len(failed)} unfinished"
+              + (" (the stopped ones kept their checkpoints)" if timed_out else "")
+              + "; rerun to go on", flush=True)
+        return EXIT_STOPPED if timed_out else (1 if failed else 0)
     unfinished = [r for r in runs if not r.finished() and r not in failed]  # skipped: another sweep holds them
     if not unfinished:
         print(f"sweep finished in {minutes:.1f} min; {len(failed)} failed", flush=True)
@@ -691,7 +747,9 @@ def slurm_submit(cli, sweep, runs, todo, out, scratch):
         return 0
     if cli.dry_run:
         for r in todo:
-            print(f"{r.name}: {how_it_starts(r)} (scratch {r.work_dir})")
+            need = predicted_seconds(r, rates)
+            about = f", about {need / 60:.0f} min" if need is not None else ""
+            print(f"{r.name}: {how_it_starts(r)}{about} (scratch {r.work_dir})")
         print(batch_script(cli, out, os.path.join(out, ".slurm", "<time>"), len(todo)))
         return 0
     stamp = time.strftime("%Y%m%d-%H%M%S")
