@@ -1,5 +1,6 @@
 """The sweep runner (tools/sweep.py): finished means the whole budget; interrupts keep checkpoints;
 reruns resume and extend runs to the same numbers as uninterrupted ones."""
+import argparse
 import contextlib
 import glob
 import json
@@ -329,6 +330,7 @@ def test_committed_sweep_files_are_valid(path, tmp_path):
         assert check.returncode == 0, (cmd, check.stderr)
 
 
+
 def test_stop_after_starts_only_the_runs_that_fit(tmp_path, capsys):
     """--stop-after: a run the measured speed says cannot finish in the time left is not started (a machine whose
     scratch folder dies with its time limit would lose it), and the sweep says so; with time enough it runs."""
@@ -337,38 +339,153 @@ def test_stop_after_starts_only_the_runs_that_fit(tmp_path, capsys):
     path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1, 2])
     scratch = ["--scratch", str(tmp_path / "s")]
     capsys.readouterr()
-    assert sweep.main([path, *scratch, "--dry-run"]) == 0
-    assert ", about 0 min (scratch" in capsys.readouterr().out  # the dry run tells each run's predicted time
+    assert sweep.main([path, *scratch, "--dry-run", "--stop-after", "0.001"]) == 0
+    out = capsys.readouterr().out  # the dry run tells each run's predicted time, and that it cannot fit
+    assert out.count(" min (more than --stop-after 0.001 allows) (scratch") == 2, out
     assert sweep.main([path, *scratch, "--stop-after", "0.001"]) == 0  # 0.06 s: no 300-step run fits
     out = capsys.readouterr().out
-    assert out.count("min left before --stop-after; left for a later sweep") == 2, out
-    assert out.strip().splitlines()[-1].startswith("sweep stopped by --stop-after 0.001 after ")
-    assert "0 done, 0 failed, 2 unfinished; rerun to go on" in out
+    assert out.count(" with the margin, 0.0 min left of --stop-after; left for a later sweep") == 2, out
+    last = out.strip().splitlines()[-1]
+    assert last.startswith("sweep stopped by --stop-after 0.001 after ") and last.endswith(
+        ": 0 done, 0 failed, 2 left for a later sweep; rerun to go on"), last
     assert not glob.glob(str(tmp_path / "s" / "*" / "*" / "*" / "runs"))  # nothing was started
     assert sweep.main([path, *scratch, "--stop-after", "60"]) == 0
     assert "sweep finished in" in capsys.readouterr().out
     assert all(r.finished() for r in sweep.plan(sweep.load_sweep(path), str(tmp_path / "out"), str(tmp_path / "s")))
 
 
-def test_stop_after_stops_a_running_training_with_its_checkpoint(tmp_path, capsys, monkeypatch):
-    """At --stop-after's end a training still running is stopped the way Ctrl-C stops it: checkpoint, no DONE;
-    the exit status is the scripts' "stopped early" and a rerun resumes it. The clock jumps past the deadline once
-    the training has evaluated at step 450, so that the test does not depend on the machine's speed."""
+def test_stop_after_margin_and_units(tmp_path):
+    """900 steps at 1 step/s: 900 s, which fits in 991 s with the 10% margin and not in 989 s; a run of unknown speed
+    fits while any time is left; a checkpoint's step counts as done."""
+    path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1], LONG)  # 900 steps
+    run = sweep.plan(sweep.load_sweep(path), str(tmp_path / "out"), str(tmp_path / "s"))[0]
+    rates = {(ENV, "matd3"): 1.0}
+    assert sweep.predicted_seconds(run, rates) == 900
+    assert sweep.fits(run, rates, 991) and not sweep.fits(run, rates, 989)
+    assert sweep.fits(run, {}, 1) and not sweep.fits(run, {}, 0)
+    run.start_step = 600
+    assert sweep.predicted_seconds(run, rates) == 300
+    assert sweep.predicted_seconds(run, {("other", "x"): 2.0}) == 150  # no speed of its own: the mean of the others
+
+
+class FakeTraining:
+    """A training as the sweep sees it: runs until a first SIGTERM, then writes its checkpoint for `stop_s` seconds
+    and exits 75; a second SIGTERM aborts it (exit 1, no checkpoint), as the scripts do."""
+
+    def __init__(self, stop_s=0.0):
+        self.returncode, self.sigterms, self.stop_s, self.stops_at = None, 0, stop_s, None
+
+    def poll(self):
+        if self.returncode is None and self.stops_at is not None and time.time() >= self.stops_at:
+            self.returncode = sweep.EXIT_STOPPED
+        return self.returncode
+
+    def send_signal(self, signum):
+        assert signum == signal.SIGTERM
+        self.sigterms += 1
+        if self.sigterms == 1:
+            self.asked_at = time.time()
+            self.stops_at = self.asked_at + self.stop_s
+        elif self.returncode is None:
+            self.returncode = 1
+
+
+def fake_sweep(tmp_path, monkeypatch, seeds, stop_s=0.0):
+    """Planned runs whose trainings are FakeTraining processes (nothing trains); returns (runs, started)."""
+    path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", seeds)
+    runs = sweep.plan(sweep.load_sweep(path), str(tmp_path / "out"), str(tmp_path / "s"))
+    started = []
+
+    def start(run, checkpoint_every):
+        run.proc, run.started = FakeTraining(stop_s), time.time()
+        started.append(run)
+        return run.proc
+
+    def finish(run):
+        run.failure = f"exit {run.proc.returncode}"
+        return "stopped" if run.proc.returncode == sweep.EXIT_STOPPED else "failed"
+
+    monkeypatch.setattr(sweep, "start", start)
+    monkeypatch.setattr(sweep, "finish", finish)
+    monkeypatch.setattr(sweep, "known_rates", lambda out: {})
+    return runs, started
+
+
+def within(seconds, fn):
+    """fn() in a thread; fails (instead of hanging the suite) if it has not returned in `seconds`."""
+    import threading
+
+    result = []
+    thread = threading.Thread(target=lambda: result.append(fn()), daemon=True)
+    thread.start()
+    thread.join(seconds)
+    assert result, f"still running after {seconds} s"
+    return result[0]
+
+
+def test_stop_after_stops_the_running_training_and_starts_nothing_more(tmp_path, monkeypatch, capsys):
+    """At the time limit the running training gets one SIGTERM (checkpoint and stop), the run queued behind it is
+    not started, and the sweep returns 75 instead of waiting for ever on the queue."""
+    runs, started = fake_sweep(tmp_path, monkeypatch, [1, 2])
+    cli = argparse.Namespace(workers=1, stop_after=0.5 / 60, checkpoint_every=100)  # MIN is minutes: 0.5 s
+    monkeypatch.setattr(signal, "signal", lambda *a: None)  # run_all in a thread: no handlers to install there
+    t0 = time.time()
+    assert within(30, lambda: sweep.run_all(runs, list(runs), str(tmp_path / "out"), {}, cli, t0)) == 75
+    assert started == runs[:1] and runs[0].proc.sigterms == 1
+    assert 0.5 <= runs[0].proc.asked_at - t0 < 5
+    out = capsys.readouterr().out
+    assert "of --stop-after are up" in out and "seed1 stopped (checkpoint kept)" in out
+    assert out.strip().endswith(": 0 done, 0 failed, 1 stopped with their checkpoints, 1 left for a later sweep; "
+                                "rerun to go on"), out
+
+
+@pytest.mark.parametrize("ctrl_c_at", [0.2, 0.6])
+def test_ctrl_c_and_the_time_limit_together_send_one_sigterm(ctrl_c_at, tmp_path, monkeypatch, capsys):
+    """A Ctrl-C shortly before the time limit, or while the trainings write the checkpoints the time limit asked
+    for, must not send them a second SIGTERM (that aborts a training: no checkpoint, reported failed)."""
+    runs, started = fake_sweep(tmp_path, monkeypatch, [1], stop_s=1.0)
+    cli = argparse.Namespace(workers=1, stop_after=0.4 / 60, checkpoint_every=100)
+    import threading
+
+    threading.Timer(ctrl_c_at, lambda: os.kill(os.getpid(), signal.SIGINT)).start()
+    status = sweep.run_all(runs, list(runs), str(tmp_path / "out"), {}, cli)
+    assert runs[0].proc.sigterms == 1 and runs[0].proc.returncode == 75
+    assert status == 128 + signal.SIGINT and "FAILED" not in capsys.readouterr().out
+
+
+def test_stop_after_stops_a_real_training_with_its_checkpoint(tmp_path, capsys, monkeypatch):
+    """The same with a real training: stopped at the time limit, it writes its checkpoint, is not published, and a
+    rerun resumes it. The --stop-after clock jumps past the limit once the training has evaluated at step 450, so
+    that the test does not depend on the machine's speed."""
     path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1], LONG)  # no measured speed: it is started
     scratch = tmp_path / "s"
-    real = time.time
 
     def clock():
         log = glob.glob(str(scratch / ENV / "matd3" / "seed1-*" / "stdout.log"))
-        return real() + (1e6 if log and "step=450" in open(log[0]).read() else 0)
+        return time.time() + (1e6 if log and "step=450" in open(log[0]).read() else 0)
 
-    monkeypatch.setattr(sweep.time, "time", clock)
+    monkeypatch.setattr(sweep, "now", clock)
     assert sweep.main([path, "--scratch", str(scratch), "--checkpoint-every", "300", "--stop-after", "30"]) == 75
     out = capsys.readouterr().out
     assert "30 min of --stop-after are up" in out and "seed1 stopped (checkpoint kept)" in out
-    assert "0 done, 0 failed, 1 unfinished (the stopped ones kept their checkpoints)" in out
+    assert out.strip().endswith(": 0 done, 0 failed, 1 stopped with their checkpoints; rerun to go on"), out
     log = glob.glob(str(scratch / ENV / "matd3" / "seed1-*" / "stdout.log"))[0]
     assert "stopped at step" in open(log).read() and processes_mentioning(os.path.dirname(log)) == []
-    monkeypatch.setattr(sweep.time, "time", real)
+    assert not (tmp_path / "out" / ENV / "matd3" / "seed1" / "DONE").exists()
+    monkeypatch.setattr(sweep, "now", time.time)
     assert sweep.main([path, "--scratch", str(scratch), "--checkpoint-every", "300"]) == 0
     assert "resuming" in open(log).read() and (tmp_path / "out" / ENV / "matd3" / "seed1" / "DONE").exists()
+
+
+def test_slurm_dry_run_gives_the_predicted_minutes(tmp_path, capsys, monkeypatch):
+    """The Slurm backend's dry run lists each run with its predicted time (measured speeds of the sibling folder)
+    and the batch script, without submitting (sbatch and squeue are stood in for: nothing is run)."""
+    first = write_sweep(tmp_path / "first.json", tmp_path / "first", [1])
+    assert sweep.main([first, "--scratch", str(tmp_path / "s1")]) == 0
+    path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1])
+    monkeypatch.setattr(sweep.shutil, "which", lambda name: f"/usr/bin/{name}")
+    monkeypatch.setattr(sweep, "slurm_queue", lambda out: {})
+    capsys.readouterr()
+    assert sweep.main([path, "--scratch", str(tmp_path / "s"), "--backend", "slurm", "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "seed1: from step 0 to 300, about 0." in out and "#SBATCH" in out, out

@@ -38,9 +38,13 @@ periodic one). Every run uses `--threads 1`.
 A machine lent for a while (a laptop until morning, a cloud or session time limit): `--stop-after MIN`
 starts only the runs that the measured speed (steps/s of the finished runs of the same env id and
 label, stage 1's for a new stage) says will finish within MIN minutes of the sweep's start, with a
-10% margin; a run that would not fit is left for a later sweep and a shorter one goes first. At MIN
-minutes a training still running is stopped as by Ctrl-C, with its checkpoint. Where a machine's
-scratch folder does not outlive the time limit, this is what keeps a long run from being lost.
+10% margin; a run that would not fit is left for a later sweep, and a later run in the order that
+does fit is started instead. At MIN minutes a training still running is stopped as by Ctrl-C, with
+its checkpoint, and nothing more starts. Where a machine's scratch folder does not outlive its time
+limit, this is what keeps a long run from being lost. Leave a few minutes between MIN and a hard
+limit: the stopped trainings still write their checkpoints, replay buffer included. Exit status: 1
+if a run failed, else 75 if the time limit stopped a training, else 0 (runs may be left for later;
+the last line says how many).
 
 On a Slurm cluster, the same sweep file with one flag (`--backend local`, the default, is the above):
 
@@ -310,18 +314,29 @@ TIME_MARGIN = 1.1  # --stop-after: a run starts only if its predicted minutes ti
 
 
 def predicted_seconds(run, rates):
-    """Seconds the run still needs at the measured speed of its (env id, label), or the mean of all measured speeds
-    where it has none; None where nothing was measured yet."""
+    """Seconds a run that has not started yet needs, from the step it starts at (its checkpoint's) to its budget, at
+    the measured speed of its (env id, label), or the mean of all measured speeds where it has none; None where
+    nothing was measured yet."""
     if not rates:
         return None
     rate = rates.get((run.env_id, run.label), sum(rates.values()) / len(rates))
-    return (run.total - progress(run)) / rate
+    return max(0, run.total - (run.start_step or 0)) / rate
 
 
 def fits(run, rates, seconds_left):
-    """Whether the run is predicted to finish in seconds_left (an unknown speed fits: nothing to judge it by)."""
+    """Whether the run is predicted to finish in seconds_left with the margin; with no measured speed, whether any
+    time is left (nothing to judge it by)."""
     need = predicted_seconds(run, rates)
-    return need is None or need * TIME_MARGIN <= seconds_left
+    return seconds_left > 0 and (need is None or need * TIME_MARGIN <= seconds_left)
+
+
+def now():
+    """The clock --stop-after reads (a test moves it on)."""
+    return time.time()
+
+
+def minutes(seconds):
+    return f"{seconds / 60:.1f} min" if seconds < 600 else f"{seconds / 60:.0f} min"
 
 
 def eta_text(runs_left, rates, workers):
@@ -341,17 +356,28 @@ class Interrupt:
     def __init__(self):
         self.signals = []
         self.procs = []
+        self.asked = set()  # the trainings asked to stop already (by a signal or by --stop-after)
         signal.signal(signal.SIGINT, self.handler)
         signal.signal(signal.SIGTERM, self.handler)
 
+    def ask(self, procs):
+        """Ask each training not asked yet to write its checkpoint and stop: one SIGTERM each (the scripts: a first
+        signal = checkpoint and stop, a second = abort)."""
+        for proc in procs:
+            if proc.poll() is None and proc not in self.asked:
+                self.asked.add(proc)
+                proc.send_signal(signal.SIGTERM)
+
     def handler(self, signum, frame):
         self.signals.append(signum)
-        first = len(self.signals) == 1
-        print("\nsweep: stopping; the running trainings write their checkpoints" if first else
-              "\nsweep: aborting the running trainings (they resume from their last periodic checkpoint)", flush=True)
+        if len(self.signals) == 1:
+            print("\nsweep: stopping; the running trainings write their checkpoints", flush=True)
+            self.ask(self.procs)
+            return
+        print("\nsweep: aborting the running trainings (they resume from their last periodic checkpoint)", flush=True)
         for proc in self.procs:
             if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)  # the scripts: first signal = checkpoint and stop, second = abort
+                proc.send_signal(signal.SIGTERM)
 
     def status(self):
         return 128 + self.signals[0] if self.signals else 0
@@ -447,6 +473,7 @@ def finish(run):
 
 
 def main(argv=None):
+    t0 = time.time()  # --stop-after counts from here
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("sweep", nargs="?", help="the sweep file (JSON)")
     parser.add_argument("--workers", type=int, default=1,
@@ -524,15 +551,13 @@ def main(argv=None):
           f"{eta_text(left, rates, workers)} with {cli.workers} worker(s)", flush=True)
     if cli.dry_run:
         for r in todo:
-            need = predicted_seconds(r, rates)
-            about = f", about {need / 60:.0f} min" if need is not None else ""
-            print(f"{r.name}: {how_it_starts(r)}{about} (scratch {r.work_dir})")
+            print(f"{r.name}: {how_it_starts(r)}{predicted_text(r, rates, cli.stop_after)} (scratch {r.work_dir})")
         return 0
     os.makedirs(out, exist_ok=True)
     record_sweep_file(cli.sweep, out, runs)
     handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     try:
-        return run_all(runs, todo, out, rates, cli)
+        return run_all(runs, todo, out, rates, cli, t0)
     finally:
         signal.signal(signal.SIGINT, handlers[0])
         signal.signal(signal.SIGTERM, handlers[1])
@@ -552,24 +577,39 @@ def record_sweep_file(path, out, runs):
     shutil.copy(path, target)
 
 
+def predicted_text(run, rates, stop_after=None):
+    """', about N min' of a dry run's line, and whether it fits in --stop-after alone (with the margin)."""
+    need = predicted_seconds(run, rates)
+    if need is None:
+        return ""
+    if stop_after is not None and not fits(run, rates, stop_after * 60):
+        return f", about {minutes(need)} (more than --stop-after {stop_after:g} allows)"
+    return f", about {minutes(need)}"
+
+
 def how_it_starts(run):
     start = f"resume from step {run.start_step}" if run.start_step else "from step 0"
     return f"{start} to {run.total}"
 
 
-def run_all(runs, todo, out, rates, cli):
-    """Run `todo` with cli.workers processes; print progress; returns the exit status."""
+def run_all(runs, todo, out, rates, cli, t0=None):
+    """Run `todo` with cli.workers processes; print progress; returns the exit status. t0: when the sweep started
+    (--stop-after counts from it)."""
     interrupt = Interrupt()
-    queue, running, failed, done, t0 = list(todo), [], [], len(runs) - len(todo), time.time()
+    t0 = time.time() if t0 is None else t0
+    queue, running, failed, stopped, done = list(todo), [], [], [], len(runs) - len(todo)
     deadline = t0 + cli.stop_after * 60 if cli.stop_after is not None else None
-    no_time, timed_out = [], False  # --stop-after: the runs left for a later sweep; whether it stopped trainings
+    no_time, time_up = [], False  # --stop-after: the runs left for a later sweep; whether it asked trainings to stop
     while queue or running:
-        while queue and len(running) < cli.workers and not interrupt.signals and not timed_out:
+        if deadline is not None and now() >= deadline:
+            no_time, queue = no_time + queue, []  # nothing starts once the time is up
+        while queue and len(running) < cli.workers and not interrupt.signals:
             run = queue.pop(0)
-            if deadline is not None and not fits(run, rates, deadline - time.time()):
+            if deadline is not None and not held_elsewhere(run) and not fits(run, rates, deadline - now()):
                 no_time.append(run)
-                print(f"{run.name}: needs about {predicted_seconds(run, rates) / 60:.0f} min, "
-                      f"{max(0, deadline - time.time()) / 60:.0f} min left before --stop-after; "
+                need = predicted_seconds(run, rates)
+                needs = "" if need is None else f"needs about {minutes(need * TIME_MARGIN)} with the margin, "
+                print(f"{run.name}: {needs}{minutes(max(0, deadline - now()))} left of --stop-after; "
                       "left for a later sweep", flush=True)
                 continue
             proc = start(run, cli.checkpoint_every)
@@ -580,13 +620,11 @@ def run_all(runs, todo, out, rates, cli):
             running.append(run)
         if interrupt.signals:
             queue = []
-        if deadline is not None and not timed_out and running and time.time() >= deadline:
-            timed_out = True  # --stop-after: the trainings still running write their checkpoints and stop
-            print(f"\nsweep: {cli.stop_after:g} min of --stop-after are up; the running trainings write their "
+        if deadline is not None and not time_up and running and now() >= deadline:
+            time_up = True  # the trainings still running write their checkpoints and stop, as on a first Ctrl-C
+            print(f"\nsweep: the {cli.stop_after:g} min of --stop-after are up; the running trainings write their "
                   "checkpoints", flush=True)
-            for run in running:
-                if run.proc.poll() is None:
-                    run.proc.send_signal(signal.SIGTERM)
+            interrupt.ask([r.proc for r in running])
         time.sleep(0.2)
         for run in [r for r in running if r.proc.poll() is not None]:
             running.remove(run)
@@ -594,10 +632,12 @@ def run_all(runs, todo, out, rates, cli):
             done = sum(r.finished() for r in runs)  # with the runs another sweep finished meanwhile
             if state == "failed":
                 failed.append(run)
+            elif state == "stopped":
+                stopped.append(run)
             rates = known_rates(out) or rates
             what = {"done": "done", "stopped": "stopped (checkpoint kept)",
                     "failed": f"FAILED ({run.failure})"}[state]
-            if interrupt.signals or timed_out:
+            if interrupt.signals or time_up:
                 status = f"{done} done, {len(running)} still stopping"
             else:
                 text, left, workers = left_text(queue, cli.workers)
@@ -609,20 +649,24 @@ def run_all(runs, todo, out, rates, cli):
         print(f"sweep interrupted after {(time.time() - t0) / 60:.1f} min: {done} done, {len(runs) - done} unfinished "
               "(checkpoints kept); rerun the same command to resume them", flush=True)
         return interrupt.status()
-    minutes = (time.time() - t0) / 60
-    if timed_out or no_time:
-        done = sum(r.finished() for r in runs)
-        print(f"sweep stopped by --stop-after {cli.stop_after:g} after {minutes:.1f} min: {done} done, "
-              f"{len(failed)} failed, {len(runs) - done - len(failed)} unfinished"
-              + (" (the stopped ones kept their checkpoints)" if timed_out else "")
-              + "; rerun to go on", flush=True)
-        return EXIT_STOPPED if timed_out else (1 if failed else 0)
+    elapsed = (time.time() - t0) / 60
+    if time_up or no_time:
+        done = sum(r.finished() for r in runs)  # with the runs another sweep finished meanwhile
+        elsewhere = [r for r in runs if not r.finished() and r not in failed + stopped and held_elsewhere(r)]
+        left = [r for r in no_time if not r.finished() and r not in elsewhere]
+        parts = [f"{done} done", f"{len(failed)} failed"]
+        parts += [f"{len(stopped)} stopped with their checkpoints"] if stopped else []
+        parts += [f"{len(left)} left for a later sweep"] if left else []
+        parts += [f"{len(elsewhere)} training in another sweep"] if elsewhere else []
+        print(f"sweep stopped by --stop-after {cli.stop_after:g} after {elapsed:.1f} min: {', '.join(parts)}; "
+              "rerun to go on", flush=True)
+        return 1 if failed else EXIT_STOPPED if stopped else 0
     unfinished = [r for r in runs if not r.finished() and r not in failed]  # skipped: another sweep holds them
     if not unfinished:
-        print(f"sweep finished in {minutes:.1f} min; {len(failed)} failed", flush=True)
+        print(f"sweep finished in {elapsed:.1f} min; {len(failed)} failed", flush=True)
     else:
         elsewhere = sum(held_elsewhere(r) for r in unfinished)
-        print(f"sweep done with its share in {minutes:.1f} min; {len(failed)} failed; {len(unfinished)} unfinished "
+        print(f"sweep done with its share in {elapsed:.1f} min; {len(failed)} failed; {len(unfinished)} unfinished "
               f"({elsewhere} of them training in another sweep)", flush=True)
     return 1 if failed else 0
 
@@ -746,10 +790,9 @@ def slurm_submit(cli, sweep, runs, todo, out, scratch):
     if not todo:
         return 0
     if cli.dry_run:
+        rates = known_rates(out)
         for r in todo:
-            need = predicted_seconds(r, rates)
-            about = f", about {need / 60:.0f} min" if need is not None else ""
-            print(f"{r.name}: {how_it_starts(r)}{about} (scratch {r.work_dir})")
+            print(f"{r.name}: {how_it_starts(r)}{predicted_text(r, rates)} (scratch {r.work_dir})")
         print(batch_script(cli, out, os.path.join(out, ".slurm", "<time>"), len(todo)))
         return 0
     stamp = time.strftime("%Y%m%d-%H%M%S")
