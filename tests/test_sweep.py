@@ -344,7 +344,7 @@ def test_stop_after_starts_only_the_runs_that_fit(tmp_path, capsys):
     assert out.count(" min (more than --stop-after 0.001 allows) (scratch") == 2, out
     assert sweep.main([path, *scratch, "--stop-after", "0.001"]) == 0  # 0.06 s: no 300-step run fits
     out = capsys.readouterr().out
-    assert out.count(" with the margin, 0.0 min left of --stop-after; left for a later sweep") == 2, out
+    assert "2 runs left for a later sweep: 0.0 min left of --stop-after, the shortest needs about " in out, out
     last = out.strip().splitlines()[-1]
     assert last.startswith("sweep stopped by --stop-after 0.001 after ") and last.endswith(
         ": 0 done, 0 failed, 2 left for a later sweep; rerun to go on"), last
@@ -366,6 +366,25 @@ def test_stop_after_margin_and_units(tmp_path):
     run.start_step = 600
     assert sweep.predicted_seconds(run, rates) == 300
     assert sweep.predicted_seconds(run, {("other", "x"): 2.0}) == 150  # no speed of its own: the mean of the others
+
+
+def test_stop_after_picks_the_longest_run_that_fits_of_the_lowest_seed(tmp_path):
+    """Seed order first; within a seed the longest run that fits (long runs at the start of the time, short ones
+    at its end); None where nothing fits."""
+    path = tmp_path / "sweep.json"
+    path.write_text(json.dumps({"out": str(tmp_path / "out"), "algorithms": {"a": ["matd3.py"], "b": ["matd3.py"]},
+                                "env_ids": ["short", "long"], "seeds": [1, 2], "flags": LONG}))  # 900 steps each
+    queue = sorted(sweep.plan(sweep.load_sweep(str(path)), str(tmp_path / "out"), str(tmp_path / "s")),
+                   key=lambda r: r.seed)
+    rates = {("short", "a"): 3.0, ("short", "b"): 2.0, ("long", "a"): 1.0, ("long", "b"): 1.5}  # 300-900 s
+    name = lambda r: r and r.name  # noqa: E731
+    assert name(sweep.pick(queue, rates, 1000)) == os.path.join("long", "a", "seed1")  # 900 s, the longest
+    assert name(sweep.pick(queue, rates, 800)) == os.path.join("long", "b", "seed1")  # 600 s
+    assert name(sweep.pick(queue, rates, 400)) == os.path.join("short", "a", "seed1")  # 300 s
+    assert sweep.pick(queue, rates, 300) is None  # 300 s needs 330 with the margin
+    seed2 = [r for r in queue if r.seed == 2]
+    assert name(sweep.pick([queue[0]] + seed2, rates, 1000)) == queue[0].name  # a fitting seed 1 goes first
+    assert name(sweep.pick(queue, {}, 1)) == queue[0].name  # no speed measured: the order of the queue
 
 
 class FakeTraining:
@@ -435,7 +454,7 @@ def test_stop_after_stops_the_running_training_and_starts_nothing_more(tmp_path,
     assert 0.5 <= runs[0].proc.asked_at - t0 < 5
     out = capsys.readouterr().out
     assert "of --stop-after are up" in out and "seed1 stopped (checkpoint kept)" in out
-    assert out.strip().endswith(": 0 done, 0 failed, 1 stopped with their checkpoints, 1 left for a later sweep; "
+    assert out.strip().endswith(": 0 done, 0 failed, 1 stopped (checkpoints kept), 1 left for a later sweep; "
                                 "rerun to go on"), out
 
 
@@ -468,7 +487,7 @@ def test_stop_after_stops_a_real_training_with_its_checkpoint(tmp_path, capsys, 
     assert sweep.main([path, "--scratch", str(scratch), "--checkpoint-every", "300", "--stop-after", "30"]) == 75
     out = capsys.readouterr().out
     assert "30 min of --stop-after are up" in out and "seed1 stopped (checkpoint kept)" in out
-    assert out.strip().endswith(": 0 done, 0 failed, 1 stopped with their checkpoints; rerun to go on"), out
+    assert out.strip().endswith(": 0 done, 0 failed, 1 stopped (checkpoints kept); rerun to go on"), out
     log = glob.glob(str(scratch / ENV / "matd3" / "seed1-*" / "stdout.log"))[0]
     assert "stopped at step" in open(log).read() and processes_mentioning(os.path.dirname(log)) == []
     assert not (tmp_path / "out" / ENV / "matd3" / "seed1" / "DONE").exists()

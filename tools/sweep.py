@@ -38,8 +38,9 @@ periodic one). Every run uses `--threads 1`.
 A machine lent for a while (a laptop until morning, a cloud or session time limit): `--stop-after MIN`
 starts only the runs that the measured speed (steps/s of the finished runs of the same env id and
 label, stage 1's for a new stage) says will finish within MIN minutes of the sweep's start, with a
-10% margin; a run that would not fit is left for a later sweep, and a later run in the order that
-does fit is started instead. At MIN minutes a training still running is stopped as by Ctrl-C, with
+10% margin. Runs still go seed by seed, but within a seed the longest run that fits starts first,
+so that long runs take the start of the time and short ones fill its end; a run that no longer
+fits is left for a later sweep. At MIN minutes a training still running is stopped as by Ctrl-C, with
 its checkpoint, and nothing more starts. Where a machine's scratch folder does not outlive its time
 limit, this is what keeps a long run from being lost. Leave a few minutes between MIN and a hard
 limit: the stopped trainings still write their checkpoints, replay buffer included. Exit status: 1
@@ -330,6 +331,30 @@ def fits(run, rates, seconds_left):
     return seconds_left > 0 and (need is None or need * TIME_MARGIN <= seconds_left)
 
 
+def pick(queue, rates, seconds_left):
+    """--stop-after's choice of the next run: of those predicted to fit in the time left, the longest of the lowest
+    seed (the seed order stays; within it, long runs take the start of the time and short ones fill its end).
+    None where none fits."""
+    fitting = [r for r in queue if fits(r, rates, seconds_left)]
+    if not fitting:
+        return None
+    seed = min(r.seed for r in fitting)
+    return max((r for r in fitting if r.seed == seed), key=lambda r: predicted_seconds(r, rates) or 0)
+
+
+def left_for_later(queue, rates, seconds_left):
+    """The line saying which runs --stop-after leaves for a later sweep, and why."""
+    needs = [predicted_seconds(r, rates) for r in queue]
+    shortest = min((n for n in needs if n is not None), default=None)
+    why = f"the shortest needs about {minutes(shortest * TIME_MARGIN)} with the margin" if shortest is not None else ""
+    return (f"{plural(len(queue), 'run')} left for a later sweep: {minutes(max(0, seconds_left))} left of "
+            f"--stop-after" + (f", {why}" if why else ""))
+
+
+def plural(n, word):
+    return f"{n} {word}" if n == 1 else f"{n} {word}s"
+
+
 def now():
     """The clock --stop-after reads (a test moves it on)."""
     return time.time()
@@ -601,17 +626,20 @@ def run_all(runs, todo, out, rates, cli, t0=None):
     deadline = t0 + cli.stop_after * 60 if cli.stop_after is not None else None
     no_time, time_up = [], False  # --stop-after: the runs left for a later sweep; whether it asked trainings to stop
     while queue or running:
-        if deadline is not None and now() >= deadline:
+        if deadline is not None and now() >= deadline and queue:
+            print(left_for_later(queue, rates, 0), flush=True)
             no_time, queue = no_time + queue, []  # nothing starts once the time is up
         while queue and len(running) < cli.workers and not interrupt.signals:
-            run = queue.pop(0)
-            if deadline is not None and not held_elsewhere(run) and not fits(run, rates, deadline - now()):
-                no_time.append(run)
-                need = predicted_seconds(run, rates)
-                needs = "" if need is None else f"needs about {minutes(need * TIME_MARGIN)} with the margin, "
-                print(f"{run.name}: {needs}{minutes(max(0, deadline - now()))} left of --stop-after; "
-                      "left for a later sweep", flush=True)
-                continue
+            if deadline is None:
+                run = queue.pop(0)
+            else:
+                run = pick(queue, rates, deadline - now())
+                if run is None:  # none fits now, nor will later (the time left only shrinks)
+                    if not running:
+                        print(left_for_later(queue, rates, deadline - now()), flush=True)
+                        no_time, queue = no_time + queue, []
+                    break
+                queue.remove(run)
             proc = start(run, cli.checkpoint_every)
             if proc is None:
                 print(f"{run.name}: {run.skipped}; skipped", flush=True)
@@ -655,7 +683,7 @@ def run_all(runs, todo, out, rates, cli, t0=None):
         elsewhere = [r for r in runs if not r.finished() and r not in failed + stopped and held_elsewhere(r)]
         left = [r for r in no_time if not r.finished() and r not in elsewhere]
         parts = [f"{done} done", f"{len(failed)} failed"]
-        parts += [f"{len(stopped)} stopped with their checkpoints"] if stopped else []
+        parts += [f"{len(stopped)} stopped (checkpoints kept)"] if stopped else []
         parts += [f"{len(left)} left for a later sweep"] if left else []
         parts += [f"{len(elsewhere)} training in another sweep"] if elsewhere else []
         print(f"sweep stopped by --stop-after {cli.stop_after:g} after {elapsed:.1f} min: {', '.join(parts)}; "
