@@ -331,24 +331,27 @@ def test_committed_sweep_files_are_valid(path, tmp_path):
 
 
 
-def test_stop_after_starts_only_the_runs_that_fit(tmp_path, capsys):
+def test_stop_after_starts_only_the_runs_that_fit(tmp_path, capsys, monkeypatch):
     """--stop-after: a run the measured speed says cannot finish in the time left is not started (a machine whose
     scratch folder dies with its time limit would lose it), and the sweep says so; with time enough it runs."""
-    first = write_sweep(tmp_path / "first.json", tmp_path / "first", [1])
-    assert sweep.main([first, "--scratch", str(tmp_path / "s1")]) == 0  # a measured speed, borrowed by its sibling
     path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1, 2])
     scratch = ["--scratch", str(tmp_path / "s")]
-    capsys.readouterr()
-    assert sweep.main([path, *scratch, "--dry-run", "--stop-after", "0.001"]) == 0
+    monkeypatch.setattr(sweep, "known_rates", lambda out: {(ENV, "matd3"): 1.0})  # 300 s for a 300-step run
+    assert sweep.main([path, *scratch, "--dry-run", "--stop-after", "1"]) == 0
     out = capsys.readouterr().out  # the dry run tells each run's predicted time, and that it cannot fit
-    assert out.count(" min (more than --stop-after 0.001 allows) (scratch") == 2, out
-    assert sweep.main([path, *scratch, "--stop-after", "0.001"]) == 0  # 0.06 s: no 300-step run fits
+    assert out.count("seed1: from step 0 to 300, about 5.0 min, left for a later sweep by --stop-after (") == 1, out
+    assert sweep.main([path, *scratch, "--stop-after", "1"]) == 0
     out = capsys.readouterr().out
-    assert "2 runs left for a later sweep: 0.0 min left of --stop-after, the shortest needs about " in out, out
+    assert "2 runs left for a later sweep: 1.0 min left of --stop-after, the shortest needs about 5.5 min with the " \
+           "margin" in out, out
     last = out.strip().splitlines()[-1]
-    assert last.startswith("sweep stopped by --stop-after 0.001 after ") and last.endswith(
+    assert last.startswith("sweep stopped by --stop-after 1 after ") and last.endswith(
         ": 0 done, 0 failed, 2 left for a later sweep; rerun to go on"), last
     assert not glob.glob(str(tmp_path / "s" / "*" / "*" / "*" / "runs"))  # nothing was started
+    monkeypatch.undo()
+    first = write_sweep(tmp_path / "first.json", tmp_path / "first", [1])
+    assert sweep.main([first, "--scratch", str(tmp_path / "s1")]) == 0  # a real measured speed, borrowed by "out"
+    capsys.readouterr()
     assert sweep.main([path, *scratch, "--stop-after", "60"]) == 0
     assert "sweep finished in" in capsys.readouterr().out
     assert all(r.finished() for r in sweep.plan(sweep.load_sweep(path), str(tmp_path / "out"), str(tmp_path / "s")))
@@ -365,7 +368,9 @@ def test_stop_after_margin_and_units(tmp_path):
     assert sweep.fits(run, {}, 1) and not sweep.fits(run, {}, 0)
     run.start_step = 600
     assert sweep.predicted_seconds(run, rates) == 300
-    assert sweep.predicted_seconds(run, {("other", "x"): 2.0}) == 150  # no speed of its own: the mean of the others
+    assert sweep.predicted_seconds(run, {("other", "x"): 2.0, ("other", "y"): 3.0}) == 150  # the slowest of others
+    slow_elsewhere = {(ENV, "x"): 3.0, (ENV, "y"): 2.0, ("other", "z"): 0.5}
+    assert sweep.predicted_seconds(run, slow_elsewhere) == 150  # the slowest on its own env id first
 
 
 def test_stop_after_picks_the_longest_run_that_fits_of_the_lowest_seed(tmp_path):
@@ -391,12 +396,15 @@ class FakeTraining:
     """A training as the sweep sees it: runs until a first SIGTERM, then writes its checkpoint for `stop_s` seconds
     and exits 75; a second SIGTERM aborts it (exit 1, no checkpoint), as the scripts do."""
 
-    def __init__(self, stop_s=0.0):
+    def __init__(self, stop_s=0.0, done_s=None):
         self.returncode, self.sigterms, self.stop_s, self.stops_at = None, 0, stop_s, None
+        self.done_at = None if done_s is None else time.time() + done_s  # when it reaches its budget by itself
 
     def poll(self):
         if self.returncode is None and self.stops_at is not None and time.time() >= self.stops_at:
             self.returncode = sweep.EXIT_STOPPED
+        if self.returncode is None and self.done_at is not None and time.time() >= self.done_at:
+            self.returncode = 0
         return self.returncode
 
     def send_signal(self, signum):
@@ -409,24 +417,27 @@ class FakeTraining:
             self.returncode = 1
 
 
-def fake_sweep(tmp_path, monkeypatch, seeds, stop_s=0.0):
+def fake_sweep(tmp_path, monkeypatch, seeds, stop_s=0.0, done_s=None, rates=None):
     """Planned runs whose trainings are FakeTraining processes (nothing trains); returns (runs, started)."""
     path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", seeds)
     runs = sweep.plan(sweep.load_sweep(path), str(tmp_path / "out"), str(tmp_path / "s"))
     started = []
 
     def start(run, checkpoint_every):
-        run.proc, run.started = FakeTraining(stop_s), time.time()
+        run.proc, run.started = FakeTraining(stop_s, done_s), time.time()
         started.append(run)
         return run.proc
 
     def finish(run):
+        if run.proc.returncode == 0:
+            run.finished = lambda: True  # as if published
+            return "done"
         run.failure = f"exit {run.proc.returncode}"
         return "stopped" if run.proc.returncode == sweep.EXIT_STOPPED else "failed"
 
     monkeypatch.setattr(sweep, "start", start)
     monkeypatch.setattr(sweep, "finish", finish)
-    monkeypatch.setattr(sweep, "known_rates", lambda out: {})
+    monkeypatch.setattr(sweep, "known_rates", lambda out: rates or {})
     return runs, started
 
 
@@ -458,6 +469,36 @@ def test_stop_after_stops_the_running_training_and_starts_nothing_more(tmp_path,
                                 "rerun to go on"), out
 
 
+def test_stop_after_ends_at_once_when_what_is_left_cannot_fit(tmp_path, monkeypatch, capsys):
+    """The last run that fitted finishes and the rest cannot fit: the sweep ends then, not at the time limit."""
+    rates = {(ENV, "matd3"): 300 / 54.5}  # 300 steps: 54.5 s, 59.95 with the margin: fits in 60 s, not in 59.7
+    runs, started = fake_sweep(tmp_path, monkeypatch, [1, 2], done_s=0.3, rates=rates)
+    cli = argparse.Namespace(workers=1, stop_after=1, checkpoint_every=100)
+    monkeypatch.setattr(signal, "signal", lambda *a: None)  # run_all in a thread: no handlers to install there
+    assert within(10, lambda: sweep.run_all(runs, list(runs), str(tmp_path / "out"), rates, cli)) == 0
+    assert started == runs[:1]
+    out = capsys.readouterr().out
+    assert "1 run left for a later sweep: 1.0 min left of --stop-after, the shortest needs about 1.0 min" in out, out
+    assert out.strip().endswith(": 1 done, 0 failed, 1 left for a later sweep; rerun to go on"), out
+
+
+def test_dry_run_plans_the_starts_as_the_sweep_picks(tmp_path):
+    """--dry-run --stop-after: the runs each worker would start, and when, by the predicted times."""
+    path = tmp_path / "sweep.json"
+    path.write_text(json.dumps({"out": str(tmp_path / "out"), "algorithms": {"a": ["matd3.py"], "b": ["matd3.py"]},
+                                "env_ids": ["short", "long"], "seeds": [1, 2], "flags": LONG}))  # 900 steps each
+    queue = sorted(sweep.plan(sweep.load_sweep(str(path)), str(tmp_path / "out"), str(tmp_path / "s")),
+                   key=lambda r: r.seed)
+    rates = {("short", "a"): 3.0, ("short", "b"): 2.0, ("long", "a"): 1.0, ("long", "b"): 1.5}  # 300-900 s
+    starts = sweep.planned_starts(queue, rates, 2, 1000)
+    # worker 1: long/a (900 s) at 0; worker 2: long/b (600 s) at 0, then at 600 short/a (330 s with the margin
+    # fits in 400, short/b's 495 does not); at 900 nothing fits in 100 s
+    assert {k: v for k, v in starts.items() if v is not None} == {
+        os.path.join("long", "a", "seed1"): 0, os.path.join("long", "b", "seed1"): 0,
+        os.path.join("short", "a", "seed1"): 600}
+    assert len(starts) == 8 and sweep.planned_starts(queue, {}, 2, 1000) == {}
+
+
 @pytest.mark.parametrize("ctrl_c_at", [0.2, 0.6])
 def test_ctrl_c_and_the_time_limit_together_send_one_sigterm(ctrl_c_at, tmp_path, monkeypatch, capsys):
     """A Ctrl-C shortly before the time limit, or while the trainings write the checkpoints the time limit asked
@@ -466,8 +507,13 @@ def test_ctrl_c_and_the_time_limit_together_send_one_sigterm(ctrl_c_at, tmp_path
     cli = argparse.Namespace(workers=1, stop_after=0.4 / 60, checkpoint_every=100)
     import threading
 
+    handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     threading.Timer(ctrl_c_at, lambda: os.kill(os.getpid(), signal.SIGINT)).start()
-    status = sweep.run_all(runs, list(runs), str(tmp_path / "out"), {}, cli)
+    try:
+        status = sweep.run_all(runs, list(runs), str(tmp_path / "out"), {}, cli)
+    finally:  # run_all's handlers stay installed otherwise (main puts the old ones back)
+        signal.signal(signal.SIGINT, handlers[0])
+        signal.signal(signal.SIGTERM, handlers[1])
     assert runs[0].proc.sigterms == 1 and runs[0].proc.returncode == 75
     assert status == 128 + signal.SIGINT and "FAILED" not in capsys.readouterr().out
 

@@ -311,16 +311,19 @@ def left_text(queue, workers):
     return text, left, workers + len(elsewhere)
 
 
+NO_SPEED = ("--stop-after: no speed measured yet (no finished run here or in a sibling folder): runs start while time "
+            "is left, and the time limit stops them with their checkpoints")
 TIME_MARGIN = 1.1  # --stop-after: a run starts only if its predicted minutes times this fit in the time left
 
 
 def predicted_seconds(run, rates):
     """Seconds a run that has not started yet needs, from the step it starts at (its checkpoint's) to its budget, at
-    the measured speed of its (env id, label), or the mean of all measured speeds where it has none; None where
-    nothing was measured yet."""
+    the measured speed of its (env id, label), or where it has none the slowest measured speed on its env id (else
+    on any: rather a run left for later than one stopped); None where nothing was measured yet."""
     if not rates:
         return None
-    rate = rates.get((run.env_id, run.label), sum(rates.values()) / len(rates))
+    same_env = [v for (env_id, _), v in rates.items() if env_id == run.env_id]
+    rate = rates.get((run.env_id, run.label), min(same_env or rates.values()))
     return max(0, run.total - (run.start_step or 0)) / rate
 
 
@@ -343,7 +346,8 @@ def pick(queue, rates, seconds_left):
 
 
 def left_for_later(queue, rates, seconds_left):
-    """The line saying which runs --stop-after leaves for a later sweep, and why."""
+    """The line saying which runs --stop-after leaves for a later sweep, and why (not those another sweep trains)."""
+    queue = [r for r in queue if not held_elsewhere(r)]
     needs = [predicted_seconds(r, rates) for r in queue]
     shortest = min((n for n in needs if n is not None), default=None)
     why = f"the shortest needs about {minutes(shortest * TIME_MARGIN)} with the margin" if shortest is not None else ""
@@ -575,8 +579,13 @@ def main(argv=None):
     print(f"{len(runs)} runs in {out}: {len(runs) - len(todo)} finished, 0 running, {text.replace('left', 'to run', 1)}; "
           f"{eta_text(left, rates, workers)} with {cli.workers} worker(s)", flush=True)
     if cli.dry_run:
+        starts = None
+        if cli.stop_after is not None:
+            starts = planned_starts(todo, rates, cli.workers, cli.stop_after * 60)
+            if not rates:
+                print(NO_SPEED, flush=True)
         for r in todo:
-            print(f"{r.name}: {how_it_starts(r)}{predicted_text(r, rates, cli.stop_after)} (scratch {r.work_dir})")
+            print(f"{r.name}: {how_it_starts(r)}{predicted_text(r, rates, starts)} (scratch {r.work_dir})")
         return 0
     os.makedirs(out, exist_ok=True)
     record_sweep_file(cli.sweep, out, runs)
@@ -602,14 +611,36 @@ def record_sweep_file(path, out, runs):
     shutil.copy(path, target)
 
 
-def predicted_text(run, rates, stop_after=None):
-    """', about N min' of a dry run's line, and whether it fits in --stop-after alone (with the margin)."""
+def predicted_text(run, rates, starts=None):
+    """', about N min' of a dry run's line; with --stop-after's planned starts, when it would start or that it would
+    be left for a later sweep."""
     need = predicted_seconds(run, rates)
     if need is None:
         return ""
-    if stop_after is not None and not fits(run, rates, stop_after * 60):
-        return f", about {minutes(need)} (more than --stop-after {stop_after:g} allows)"
-    return f", about {minutes(need)}"
+    if starts is None:
+        return f", about {minutes(need)}"
+    if starts.get(run.name) is None:
+        return f", about {minutes(need)}, left for a later sweep by --stop-after"
+    return f", about {minutes(need)}, would start at +{minutes(starts[run.name])}"
+
+
+def planned_starts(todo, rates, workers, seconds):
+    """--dry-run --stop-after: when each run would start (seconds after the sweep's start) if the predicted times
+    held, by the sweep's own choice (pick) on `workers` workers; None for a run left for a later sweep. {} where no
+    speed is measured (nothing to plan by)."""
+    if not rates:
+        return {}
+    starts = {r.name: None for r in todo}
+    queue, free = [r for r in todo if not held_elsewhere(r)], [0.0] * workers  # when each worker is free next
+    while queue and free:
+        free.sort()
+        run = pick(queue, rates, seconds - free[0])
+        if run is None:  # nothing fits in what this worker has left; the others have less
+            break
+        queue.remove(run)
+        starts[run.name] = free[0]
+        free[0] += predicted_seconds(run, rates)
+    return starts
 
 
 def how_it_starts(run):
@@ -625,6 +656,8 @@ def run_all(runs, todo, out, rates, cli, t0=None):
     queue, running, failed, stopped, done = list(todo), [], [], [], len(runs) - len(todo)
     deadline = t0 + cli.stop_after * 60 if cli.stop_after is not None else None
     no_time, time_up = [], False  # --stop-after: the runs left for a later sweep; whether it asked trainings to stop
+    if deadline is not None and not rates:
+        print(NO_SPEED, flush=True)
     while queue or running:
         if deadline is not None and now() >= deadline and queue:
             print(left_for_later(queue, rates, 0), flush=True)
@@ -634,7 +667,7 @@ def run_all(runs, todo, out, rates, cli, t0=None):
                 run = queue.pop(0)
             else:
                 run = pick(queue, rates, deadline - now())
-                if run is None:  # none fits now, nor will later (the time left only shrinks)
+                if run is None:  # none fits now; one may once a finished run refines the speeds, or none ever
                     if not running:
                         print(left_for_later(queue, rates, deadline - now()), flush=True)
                         no_time, queue = no_time + queue, []
@@ -648,11 +681,16 @@ def run_all(runs, todo, out, rates, cli, t0=None):
             running.append(run)
         if interrupt.signals:
             queue = []
-        if deadline is not None and not time_up and running and now() >= deadline:
+            interrupt.ask(interrupt.procs)  # one started while the signal came: asked too (nothing is asked twice)
+        if deadline is not None and not time_up and running and not interrupt.signals and now() >= deadline:
             time_up = True  # the trainings still running write their checkpoints and stop, as on a first Ctrl-C
             print(f"\nsweep: the {cli.stop_after:g} min of --stop-after are up; the running trainings write their "
                   "checkpoints", flush=True)
-            interrupt.ask([r.proc for r in running])
+            blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+            try:  # no Ctrl-C between asking a training and noting it as asked
+                interrupt.ask([r.proc for r in running])
+            finally:
+                signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
         time.sleep(0.2)
         for run in [r for r in running if r.proc.poll() is not None]:
             running.remove(run)
@@ -681,7 +719,7 @@ def run_all(runs, todo, out, rates, cli, t0=None):
     if time_up or no_time:
         done = sum(r.finished() for r in runs)  # with the runs another sweep finished meanwhile
         elsewhere = [r for r in runs if not r.finished() and r not in failed + stopped and held_elsewhere(r)]
-        left = [r for r in no_time if not r.finished() and r not in elsewhere]
+        left = [r for r in runs if not r.finished() and r not in failed + stopped + elsewhere]
         parts = [f"{done} done", f"{len(failed)} failed"]
         parts += [f"{len(stopped)} stopped (checkpoints kept)"] if stopped else []
         parts += [f"{len(left)} left for a later sweep"] if left else []
