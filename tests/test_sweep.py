@@ -5,6 +5,7 @@ import contextlib
 import glob
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -480,6 +481,42 @@ def test_stop_after_ends_at_once_when_what_is_left_cannot_fit(tmp_path, monkeypa
     out = capsys.readouterr().out
     assert "1 run left for a later sweep: 1.0 min left of --stop-after, the shortest needs about 1.0 min" in out, out
     assert out.strip().endswith(": 1 done, 0 failed, 1 left for a later sweep; rerun to go on"), out
+
+
+def test_a_training_too_slow_here_is_stopped_early_and_slows_the_predictions(tmp_path, monkeypatch, capsys):
+    """The measured speeds say a run takes 1 s; here it goes 20 steps/s (15 s for 300 steps) and the limit is 6 s:
+    once its own speed is measured it is stopped with its checkpoint (its worker is left to runs that fit), and the
+    next run, predicted with the speed here, is left for later instead of started."""
+    rates = {(ENV, "matd3"): 300.0}
+    runs, started = fake_sweep(tmp_path, monkeypatch, [1, 2], stop_s=0.1, rates=rates)
+    monkeypatch.setattr(sweep, "progress", lambda r: 0 if r.started is None else int((time.time() - r.started) * 20))
+    monkeypatch.setattr(sweep, "LIVE_MIN_SECONDS", 0.3)
+    monkeypatch.setattr(sweep, "LIVE_CHECK_SECONDS", 0.05)
+    monkeypatch.setattr(signal, "signal", lambda *a: None)  # run_all in a thread: no handlers to install there
+    cli = argparse.Namespace(workers=1, stop_after=0.1, checkpoint_every=100)
+    t0 = time.time()
+    assert within(30, lambda: sweep.run_all(runs, list(runs), str(tmp_path / "out"), rates, cli, t0)) == 75
+    assert started == runs[:1] and runs[0].proc.sigterms == 1 and runs[0].proc.asked_at - t0 < 3  # not at 6 s
+    out = capsys.readouterr().out
+    assert "--stop-after: trainings here run at 0.07x the measured speeds" in out, out
+    assert re.search(r"seed1: at its speed here \((19|20|21)\.\d steps/s\) it would end about ", out), out
+    assert "1 run left for a later sweep" in out and out.strip().endswith(
+        ": 0 done, 0 failed, 1 stopped (checkpoints kept), 1 left for a later sweep; rerun to go on"), out
+
+
+def test_live_rate_leaves_out_the_start_up(tmp_path, monkeypatch):
+    """A training's speed here counts from its first evaluation after it started, once that is LIVE_MIN_SECONDS
+    old."""
+    path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1], LONG)
+    run = sweep.plan(sweep.load_sweep(path), str(tmp_path / "out"), str(tmp_path / "s"))[0]
+    run.start_step, steps, marks = 300, [300], {}
+    monkeypatch.setattr(sweep, "progress", lambda r: steps[0])
+    assert sweep.live_rate(run, 100.0, marks) is None and marks == {}  # still starting: nothing evaluated
+    steps[0] = 450
+    assert sweep.live_rate(run, 160.0, marks) is None and marks == {run.name: (160.0, 450)}
+    steps[0] = 600
+    assert sweep.live_rate(run, 160.0 + sweep.LIVE_MIN_SECONDS - 1, marks) is None  # not measured long enough
+    assert sweep.live_rate(run, 160.0 + 300, marks) == 0.5  # 150 steps in 300 s, the 60 s of start-up left out
 
 
 def test_dry_run_plans_the_starts_as_the_sweep_picks(tmp_path):

@@ -40,8 +40,11 @@ starts only the runs that the measured speed (steps/s of the finished runs of th
 label, stage 1's for a new stage) says will finish within MIN minutes of the sweep's start, with a
 10% margin. Runs still go seed by seed, but within a seed the longest run that fits starts first,
 so that long runs take the start of the time and short ones fill its end; a run that no longer
-fits is left for a later sweep. At MIN minutes a training still running is stopped as by Ctrl-C, with
-its checkpoint, and nothing more starts. Where a machine's scratch folder does not outlive its time
+fits is left for a later sweep. The speeds were measured where those runs trained; once a training
+here has run 3 minutes, its own speed scales every prediction (the slowest such ratio), and a
+training that at its speed here cannot finish in time is stopped at once, with its checkpoint, to
+leave its worker to runs that can. At MIN minutes a training still running is stopped as by Ctrl-C,
+with its checkpoint, and nothing more starts. Where a machine's scratch folder does not outlive its time
 limit, this is what keeps a long run from being lost. Leave a few minutes between MIN and a hard
 limit: the stopped trainings still write their checkpoints, replay buffer included. Exit status: 1
 if a run failed, else 75 if the time limit stopped a training, else 0 (runs may be left for later;
@@ -322,9 +325,29 @@ def predicted_seconds(run, rates):
     on any: rather a run left for later than one stopped); None where nothing was measured yet."""
     if not rates:
         return None
+    return max(0, run.total - (run.start_step or 0)) / rate_of(run, rates)
+
+
+def rate_of(run, rates):
+    """The steps/s predictions use for a run (see predicted_seconds); rates must not be empty."""
     same_env = [v for (env_id, _), v in rates.items() if env_id == run.env_id]
-    rate = rates.get((run.env_id, run.label), min(same_env or rates.values()))
-    return max(0, run.total - (run.start_step or 0)) / rate
+    return rates.get((run.env_id, run.label), min(same_env or rates.values()))
+
+
+LIVE_MIN_SECONDS = 180  # --stop-after: a training's own speed counts once measured over this long
+LIVE_CHECK_SECONDS = 10  # and is looked at this often
+
+
+def live_rate(run, t, marks):
+    """Steps/s of a running training here, from its first evaluation after it started (so without its start-up) to
+    its latest; None until that spans LIVE_MIN_SECONDS. marks: run name -> (time, step) of that first evaluation."""
+    step = progress(run)
+    if run.name not in marks:
+        if step > (run.start_step or 0):
+            marks[run.name] = (t, step)
+        return None
+    t0, step0 = marks[run.name]
+    return (step - step0) / (t - t0) if t - t0 >= LIVE_MIN_SECONDS and step > step0 else None
 
 
 def fits(run, rates, seconds_left):
@@ -648,6 +671,15 @@ def how_it_starts(run):
     return f"{start} to {run.total}"
 
 
+def ask_blocked(interrupt, procs):
+    """interrupt.ask(procs) with Ctrl-C held off: none between asking a training and noting it as asked."""
+    blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    try:
+        interrupt.ask(procs)
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
+
+
 def run_all(runs, todo, out, rates, cli, t0=None):
     """Run `todo` with cli.workers processes; print progress; returns the exit status. t0: when the sweep started
     (--stop-after counts from it)."""
@@ -656,20 +688,25 @@ def run_all(runs, todo, out, rates, cli, t0=None):
     queue, running, failed, stopped, done = list(todo), [], [], [], len(runs) - len(todo)
     deadline = t0 + cli.stop_after * 60 if cli.stop_after is not None else None
     no_time, time_up = [], False  # --stop-after: the runs left for a later sweep; whether it asked trainings to stop
+    marks, factor, checked = {}, None, 0.0  # --stop-after: first evaluations; the speed here / the measured speeds
+
+    def here():  # the measured speeds as fast as this machine runs them now
+        return {k: v * factor for k, v in rates.items()} if factor else rates
+
     if deadline is not None and not rates:
         print(NO_SPEED, flush=True)
     while queue or running:
         if deadline is not None and now() >= deadline and queue:
-            print(left_for_later(queue, rates, 0), flush=True)
+            print(left_for_later(queue, here(), 0), flush=True)
             no_time, queue = no_time + queue, []  # nothing starts once the time is up
         while queue and len(running) < cli.workers and not interrupt.signals:
             if deadline is None:
                 run = queue.pop(0)
             else:
-                run = pick(queue, rates, deadline - now())
+                run = pick(queue, here(), deadline - now())
                 if run is None:  # none fits now; one may once a finished run refines the speeds, or none ever
                     if not running:
-                        print(left_for_later(queue, rates, deadline - now()), flush=True)
+                        print(left_for_later(queue, here(), deadline - now()), flush=True)
                         no_time, queue = no_time + queue, []
                     break
                 queue.remove(run)
@@ -682,15 +719,27 @@ def run_all(runs, todo, out, rates, cli, t0=None):
         if interrupt.signals:
             queue = []
             interrupt.ask(interrupt.procs)  # one started while the signal came: asked too (nothing is asked twice)
+        if deadline is not None and not interrupt.signals and time.time() - checked >= LIVE_CHECK_SECONDS:
+            checked = time.time()  # the speed here: another machine or load than where the speeds were measured
+            live = [(r, live_rate(r, checked, marks)) for r in running]
+            live = [(r, v) for r, v in live if v]
+            if live and rates:
+                if factor is None:
+                    print(f"--stop-after: trainings here run at {min(v / rate_of(r, rates) for r, v in live):.2f}x the "
+                          "measured speeds; predictions use that from now on", flush=True)
+                factor = min(v / rate_of(r, rates) for r, v in live)
+            for r, v in live:  # one that cannot finish in time gives its worker to runs that can
+                late = now() + (r.total - progress(r)) / v - deadline
+                if late > 0 and r.proc not in interrupt.asked:
+                    print(f"{r.name}: at its speed here ({v:.1f} steps/s) it would end about {minutes(late)} after "
+                          "--stop-after's limit; stopped now with its checkpoint, to leave the time to runs that fit",
+                          flush=True)
+                    ask_blocked(interrupt, [r.proc])
         if deadline is not None and not time_up and running and not interrupt.signals and now() >= deadline:
             time_up = True  # the trainings still running write their checkpoints and stop, as on a first Ctrl-C
             print(f"\nsweep: the {cli.stop_after:g} min of --stop-after are up; the running trainings write their "
                   "checkpoints", flush=True)
-            blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
-            try:  # no Ctrl-C between asking a training and noting it as asked
-                interrupt.ask([r.proc for r in running])
-            finally:
-                signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
+            ask_blocked(interrupt, [r.proc for r in running])
         time.sleep(0.2)
         for run in [r for r in running if r.proc.poll() is not None]:
             running.remove(run)
@@ -708,7 +757,7 @@ def run_all(runs, todo, out, rates, cli, t0=None):
             else:
                 text, left, workers = left_text(queue, cli.workers)
                 left += [(r, r.total - progress(r)) for r in running]
-                status = f"{done} done, {len(running)} running, {text}; {eta_text(left, rates, workers)}"
+                status = f"{done} done, {len(running)} running, {text}; {eta_text(left, here(), workers)}"
             print(f"{run.name} {what} in {(time.time() - run.started) / 60:.1f} min; {status}", flush=True)
     if interrupt.signals:
         done = sum(r.finished() for r in runs)  # with the runs another sweep finished meanwhile
