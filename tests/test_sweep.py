@@ -504,6 +504,22 @@ def test_a_training_too_slow_here_is_stopped_early_and_slows_the_predictions(tmp
         ": 0 done, 0 failed, 1 stopped (checkpoints kept), 1 left for a later sweep; rerun to go on"), out
 
 
+def test_only_a_measured_pair_sets_the_speed_here(tmp_path, monkeypatch, capsys):
+    """A training whose (env id, label) has no finished run is predicted with another pair's speed: its own speed
+    here says nothing about the machine, so it does not scale the predictions (nor is it stopped: 1 s of 60 left)."""
+    rates = {(ENV, "other"): 1.0}  # a slow pair; matd3 has no speed of its own and borrows it
+    runs, started = fake_sweep(tmp_path, monkeypatch, [1], done_s=1.0, rates=rates)
+    monkeypatch.setattr(sweep, "progress", lambda r: 0 if r.started is None else int((time.time() - r.started) * 300))
+    monkeypatch.setattr(sweep, "LIVE_MIN_SECONDS", 0.3)
+    monkeypatch.setattr(sweep, "LIVE_CHECK_SECONDS", 0.05)
+    monkeypatch.setattr(signal, "signal", lambda *a: None)
+    cli = argparse.Namespace(workers=1, stop_after=10, checkpoint_every=100)
+    runs[0].total = 100_000  # predicted 100 000 s at the borrowed speed: does not fit, so start it by hand
+    monkeypatch.setattr(sweep, "pick", lambda queue, rates, left: queue[0])
+    assert within(30, lambda: sweep.run_all(runs, list(runs), str(tmp_path / "out"), rates, cli)) == 0
+    assert "trainings here run at" not in capsys.readouterr().out
+
+
 def test_live_rate_leaves_out_the_start_up(tmp_path, monkeypatch):
     """A training's speed here counts from its first evaluation after it started, once that is LIVE_MIN_SECONDS
     old."""

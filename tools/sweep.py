@@ -41,7 +41,8 @@ label, stage 1's for a new stage) says will finish within MIN minutes of the swe
 10% margin. Runs still go seed by seed, but within a seed the longest run that fits starts first,
 so that long runs take the start of the time and short ones fill its end; a run that no longer
 fits is left for a later sweep. The speeds were measured where those runs trained; once a training
-here has run 3 minutes, its own speed scales every prediction (the slowest such ratio), and a
+here has run 3 minutes, its own speed over the measured one of its (env id, label) scales every
+prediction (the slowest such ratio; a pair with no finished run gives none), and a
 training that at its speed here cannot finish in time is stopped at once, with its checkpoint, to
 leave its worker to runs that can. At MIN minutes a training still running is stopped as by Ctrl-C,
 with its checkpoint, and nothing more starts. Where a machine's scratch folder does not outlive its time
@@ -723,11 +724,12 @@ def run_all(runs, todo, out, rates, cli, t0=None):
             checked = time.time()  # the speed here: another machine or load than where the speeds were measured
             live = [(r, live_rate(r, checked, marks)) for r in running]
             live = [(r, v) for r, v in live if v]
-            if live and rates:
+            ratios = [v / rates[(r.env_id, r.label)] for r, v in live if (r.env_id, r.label) in rates]  # own speeds
+            if ratios:
                 if factor is None:
-                    print(f"--stop-after: trainings here run at {min(v / rate_of(r, rates) for r, v in live):.2f}x the "
-                          "measured speeds; predictions use that from now on", flush=True)
-                factor = min(v / rate_of(r, rates) for r, v in live)
+                    print(f"--stop-after: trainings here run at {min(ratios):.2f}x the measured speeds; predictions "
+                          "use that from now on", flush=True)
+                factor = min(ratios)
             for r, v in live:  # one that cannot finish in time gives its worker to runs that can
                 late = now() + (r.total - progress(r)) / v - deadline
                 if late > 0 and r.proc not in interrupt.asked:
