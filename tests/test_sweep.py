@@ -425,7 +425,7 @@ def fake_sweep(tmp_path, monkeypatch, seeds, stop_s=0.0, done_s=None, rates=None
     started = []
 
     def start(run, checkpoint_every):
-        run.proc, run.started = FakeTraining(stop_s, done_s), time.time()
+        run.proc, run.started = FakeTraining(stop_s, done_s(run) if callable(done_s) else done_s), time.time()
         started.append(run)
         return run.proc
 
@@ -483,25 +483,58 @@ def test_stop_after_ends_at_once_when_what_is_left_cannot_fit(tmp_path, monkeypa
     assert out.strip().endswith(": 1 done, 0 failed, 1 left for a later sweep; rerun to go on"), out
 
 
-def test_a_training_too_slow_here_is_stopped_early_and_slows_the_predictions(tmp_path, monkeypatch, capsys):
-    """The measured speeds say a run takes 1 s; here it goes 20 steps/s (15 s for 300 steps) and the limit is 6 s:
-    once its own speed is measured it is stopped with its checkpoint (its worker is left to runs that fit), and the
-    next run, predicted with the speed here, is left for later instead of started."""
-    rates = {(ENV, "matd3"): 300.0}
-    runs, started = fake_sweep(tmp_path, monkeypatch, [1, 2], stop_s=0.1, rates=rates)
-    monkeypatch.setattr(sweep, "progress", lambda r: 0 if r.started is None else int((time.time() - r.started) * 20))
+def slow_here(monkeypatch, steps_per_second=20):
+    """Fake trainings that go `steps_per_second` here, and a speed check that looks every 0.05 s over 0.3 s."""
+    monkeypatch.setattr(sweep, "progress", lambda r: 0 if r.started is None else
+                        min(r.total, int((time.time() - r.started) * steps_per_second)))
     monkeypatch.setattr(sweep, "LIVE_MIN_SECONDS", 0.3)
     monkeypatch.setattr(sweep, "LIVE_CHECK_SECONDS", 0.05)
     monkeypatch.setattr(signal, "signal", lambda *a: None)  # run_all in a thread: no handlers to install there
-    cli = argparse.Namespace(workers=1, stop_after=0.1, checkpoint_every=100)
+
+
+@pytest.mark.parametrize("seed2_steps", [20, 3000])
+def test_a_training_too_slow_here_gives_its_worker_to_a_run_that_fits(seed2_steps, tmp_path, monkeypatch, capsys):
+    """The measured speeds (3000 steps/s) say seed 1's 3000 steps take 1 s; here it goes 20 steps/s (150 s) and the
+    limit is 3 s. Once its own speed is measured the predictions slow down to it (0.0067x), and if a queued run fits
+    at that speed (seed 2 of 20 steps: 1 s) seed 1 is stopped early with its checkpoint and seed 2 takes its worker;
+    if none fits (seed 2 of 3000 steps) seed 1 goes on until the limit, where it is stopped as usual."""
+    rates = {(ENV, "matd3"): 3000.0}
+    runs, started = fake_sweep(tmp_path, monkeypatch, [1, 2], stop_s=0.1, rates=rates,
+                               done_s=lambda r: 0.2 if r.seed == 2 else None)
+    runs[0].total, runs[1].total = 3000, seed2_steps
+    slow_here(monkeypatch)
+    cli = argparse.Namespace(workers=1, stop_after=0.05, checkpoint_every=100)
     t0 = time.time()
     assert within(30, lambda: sweep.run_all(runs, list(runs), str(tmp_path / "out"), rates, cli, t0)) == 75
-    assert started == runs[:1] and runs[0].proc.sigterms == 1 and runs[0].proc.asked_at - t0 < 3  # not at 6 s
     out = capsys.readouterr().out
-    assert "--stop-after: trainings here run at 0.07x the measured speeds" in out, out
-    assert re.search(r"seed1: at its speed here \((19|20|21)\.\d steps/s\) it would end about ", out), out
-    assert "1 run left for a later sweep" in out and out.strip().endswith(
-        ": 0 done, 0 failed, 1 stopped (checkpoints kept), 1 left for a later sweep; rerun to go on"), out
+    assert "--stop-after: trainings here run at 0.01x the measured speeds" in out, out
+    assert runs[0].proc.sigterms == 1
+    if seed2_steps == 20:
+        assert started == runs and runs[0].proc.asked_at - t0 < 2, out  # early, not at the limit
+        assert re.search(r"seed1: at its speed here \(\d\d\.\d steps/s\) it needs about 2\.\d min more, "
+                         r"\d\.\d min are left; stopped now", out), out
+        assert out.strip().endswith(": 1 done, 0 failed, 1 stopped (checkpoints kept); rerun to go on"), out
+    else:
+        assert started == runs[:1] and runs[0].proc.asked_at - t0 >= 2.9, out  # at the limit
+        assert "stopped now" not in out and out.strip().endswith(
+            ": 0 done, 0 failed, 1 stopped (checkpoints kept), 1 left for a later sweep; rerun to go on"), out
+
+
+def test_a_speed_measured_here_is_not_slowed_again(tmp_path, monkeypatch, capsys):
+    """Seed 1 trains here from step 0 at 200 steps/s against a measured 400 (0.5x); when it is done, its pair's speed
+    comes from it (200) and seed 2 is predicted at that, not at 0.5 x 200: 2000 steps need 10 s (11 with the
+    margin) and fit in the 14 s left; slowed twice they would need 22."""
+    rates = {(ENV, "matd3"): 400.0}
+    runs, started = fake_sweep(tmp_path, monkeypatch, [1, 2], rates={(ENV, "matd3"): 200.0},
+                               done_s=lambda r: 1.0 if r.seed == 1 else 0.1)
+    runs[0].total = runs[1].total = 2000
+    for r in runs:
+        r.start_step = 0
+    slow_here(monkeypatch, steps_per_second=200)
+    cli = argparse.Namespace(workers=1, stop_after=0.25, checkpoint_every=100)  # 15 s
+    assert within(30, lambda: sweep.run_all(runs, list(runs), str(tmp_path / "out"), rates, cli)) == 0
+    out = capsys.readouterr().out
+    assert re.search(r"trainings here run at 0\.(4[6-9]|5[0-4])x", out) and started == runs, out
 
 
 def test_only_a_measured_pair_sets_the_speed_here(tmp_path, monkeypatch, capsys):
@@ -527,12 +560,28 @@ def test_live_rate_leaves_out_the_start_up(tmp_path, monkeypatch):
     run = sweep.plan(sweep.load_sweep(path), str(tmp_path / "out"), str(tmp_path / "s"))[0]
     run.start_step, steps, marks = 300, [300], {}
     monkeypatch.setattr(sweep, "progress", lambda r: steps[0])
-    assert sweep.live_rate(run, 100.0, marks) is None and marks == {}  # still starting: nothing evaluated
+    assert sweep.live_rate(run, 100.0, marks) is None and marks == {run.name: (None, 300)}  # still starting
     steps[0] = 450
     assert sweep.live_rate(run, 160.0, marks) is None and marks == {run.name: (160.0, 450)}
     steps[0] = 600
     assert sweep.live_rate(run, 160.0 + sweep.LIVE_MIN_SECONDS - 1, marks) is None  # not measured long enough
     assert sweep.live_rate(run, 160.0 + 300, marks) == 0.5  # 150 steps in 300 s, the 60 s of start-up left out
+
+
+def test_live_rate_waits_out_the_stale_rows_of_a_resumed_run(tmp_path, monkeypatch):
+    """Resumed from its step-300 checkpoint, a run's eval.csv still holds rows to step 750 from before (a hard stop
+    after the checkpoint) until it has loaded the checkpoint: its speed counts from its first new evaluation."""
+    path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1], LONG)
+    run = sweep.plan(sweep.load_sweep(path), str(tmp_path / "out"), str(tmp_path / "s"))[0]
+    run.start_step, steps, marks = 300, [750], {}
+    monkeypatch.setattr(sweep, "progress", lambda r: steps[0])
+    assert sweep.live_rate(run, 0.0, marks) is None  # the stale rows: no mark at step 750
+    steps[0] = 300  # eval.csv cut back to the checkpoint
+    assert sweep.live_rate(run, 30.0, marks) is None and marks[run.name] == (None, 300)
+    steps[0] = 450
+    assert sweep.live_rate(run, 60.0, marks) is None and marks[run.name] == (60.0, 450)
+    steps[0] = 600
+    assert sweep.live_rate(run, 60.0 + 300, marks) == 0.5
 
 
 def test_dry_run_plans_the_starts_as_the_sweep_picks(tmp_path):

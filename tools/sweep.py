@@ -41,10 +41,11 @@ label, stage 1's for a new stage) says will finish within MIN minutes of the swe
 10% margin. Runs still go seed by seed, but within a seed the longest run that fits starts first,
 so that long runs take the start of the time and short ones fill its end; a run that no longer
 fits is left for a later sweep. The speeds were measured where those runs trained; once a training
-here has run 3 minutes, its own speed over the measured one of its (env id, label) scales every
-prediction (the slowest such ratio; a pair with no finished run gives none), and a
-training that at its speed here cannot finish in time is stopped at once, with its checkpoint, to
-leave its worker to runs that can. At MIN minutes a training still running is stopped as by Ctrl-C,
+here has run 3 minutes, its speed over the measured one of its (env id, label) scales the
+predictions of the pairs not yet finished here (the slowest such ratio, never above 1: rather a run
+left for later than one stopped), and a training that at its speed here would need more than the
+time left (with the margin) is stopped at once, with its checkpoint, if that frees its worker for a
+queued run that fits. At MIN minutes a training still running is stopped as by Ctrl-C,
 with its checkpoint, and nothing more starts. Where a machine's scratch folder does not outlive its time
 limit, this is what keeps a long run from being lost. Leave a few minutes between MIN and a hard
 limit: the stopped trainings still write their checkpoints, replay buffer included. Exit status: 1
@@ -340,14 +341,17 @@ LIVE_CHECK_SECONDS = 10  # and is looked at this often
 
 
 def live_rate(run, t, marks):
-    """Steps/s of a running training here, from its first evaluation after it started (so without its start-up) to
-    its latest; None until that spans LIVE_MIN_SECONDS. marks: run name -> (time, step) of that first evaluation."""
+    """Steps/s of a running training here, from its first new evaluation (so without its start-up) to its latest; None
+    until that spans LIVE_MIN_SECONDS. marks: run name -> the step first seen (None, step), then (time, step) of the
+    first evaluation after it. The step first seen may be stale: a run resumed from a checkpoint older than its last
+    evaluations keeps those rows until it has loaded the checkpoint and rewritten its eval.csv."""
     step = progress(run)
-    if run.name not in marks:
-        if step > (run.start_step or 0):
-            marks[run.name] = (t, step)
+    mark = marks.setdefault(run.name, (None, step))
+    if mark[0] is None or step < mark[1]:  # not evaluated since it was first seen, or its eval.csv was cut back
+        if step != mark[1]:
+            marks[run.name] = (None, step) if step < mark[1] else (t, step)
         return None
-    t0, step0 = marks[run.name]
+    t0, step0 = mark
     return (step - step0) / (t - t0) if t - t0 >= LIVE_MIN_SECONDS and step > step0 else None
 
 
@@ -689,10 +693,12 @@ def run_all(runs, todo, out, rates, cli, t0=None):
     queue, running, failed, stopped, done = list(todo), [], [], [], len(runs) - len(todo)
     deadline = t0 + cli.stop_after * 60 if cli.stop_after is not None else None
     no_time, time_up = [], False  # --stop-after: the runs left for a later sweep; whether it asked trainings to stop
-    marks, factor, checked = {}, None, 0.0  # --stop-after: first evaluations; the speed here / the measured speeds
+    # --stop-after: first evaluations (live_rate); the speed here over the measured speeds (at most 1); when checked
+    marks, factor, shown, checked = {}, None, None, 0.0
+    measured, here_pairs = dict(rates), set()  # the speeds as the sweep started; the pairs finished in this sweep
 
-    def here():  # the measured speeds as fast as this machine runs them now
-        return {k: v * factor for k, v in rates.items()} if factor else rates
+    def here():  # the speeds as this machine runs them now: those measured elsewhere scaled, its own as they are
+        return {k: v if k in here_pairs or not factor else v * factor for k, v in rates.items()}
 
     if deadline is not None and not rates:
         print(NO_SPEED, flush=True)
@@ -722,20 +728,21 @@ def run_all(runs, todo, out, rates, cli, t0=None):
             interrupt.ask(interrupt.procs)  # one started while the signal came: asked too (nothing is asked twice)
         if deadline is not None and not interrupt.signals and time.time() - checked >= LIVE_CHECK_SECONDS:
             checked = time.time()  # the speed here: another machine or load than where the speeds were measured
-            live = [(r, live_rate(r, checked, marks)) for r in running]
+            live = [(r, live_rate(r, checked, marks)) for r in running if r.proc not in interrupt.asked]
             live = [(r, v) for r, v in live if v]
-            ratios = [v / rates[(r.env_id, r.label)] for r, v in live if (r.env_id, r.label) in rates]  # own speeds
-            if ratios:
-                if factor is None:
-                    print(f"--stop-after: trainings here run at {min(ratios):.2f}x the measured speeds; predictions "
-                          "use that from now on", flush=True)
-                factor = min(ratios)
-            for r, v in live:  # one that cannot finish in time gives its worker to runs that can
-                late = now() + (r.total - progress(r)) / v - deadline
-                if late > 0 and r.proc not in interrupt.asked:
-                    print(f"{r.name}: at its speed here ({v:.1f} steps/s) it would end about {minutes(late)} after "
-                          "--stop-after's limit; stopped now with its checkpoint, to leave the time to runs that fit",
-                          flush=True)
+            ratios = [v / measured[(r.env_id, r.label)] for r, v in live if (r.env_id, r.label) in measured]
+            if ratios:  # against the speeds the sweep started with, each pair's own; never above 1 (faster here:
+                factor = min(1.0, *ratios)  # runs are rather left for later than stopped)
+                if shown is None or abs(factor - shown) > 0.1 * shown:
+                    shown = factor
+                    print(f"--stop-after: trainings here run at {factor:.2f}x the measured speeds; predictions use "
+                          "that from now on", flush=True)
+            for r, v in live:  # one that cannot finish in time gives its worker to a queued run that can
+                need, left = (r.total - progress(r)) / v, deadline - now()
+                if need > TIME_MARGIN * left and pick(queue, here(), left) is not None:
+                    print(f"{r.name}: at its speed here ({v:.1f} steps/s) it needs about {minutes(need)} more, "
+                          f"{minutes(left)} are left; stopped now with its checkpoint, to leave its worker to a run "
+                          "that fits", flush=True)
                     ask_blocked(interrupt, [r.proc])
         if deadline is not None and not time_up and running and not interrupt.signals and now() >= deadline:
             time_up = True  # the trainings still running write their checkpoints and stop, as on a first Ctrl-C
@@ -751,6 +758,8 @@ def run_all(runs, todo, out, rates, cli, t0=None):
                 failed.append(run)
             elif state == "stopped":
                 stopped.append(run)
+            if state == "done" and run.start_step == 0:
+                here_pairs.add((run.env_id, run.label))  # trained here from its start: its speed is this machine's
             rates = known_rates(out) or rates
             what = {"done": "done", "stopped": "stopped (checkpoint kept)",
                     "failed": f"FAILED ({run.failure})"}[state]
@@ -767,7 +776,7 @@ def run_all(runs, todo, out, rates, cli, t0=None):
               "(checkpoints kept); rerun the same command to resume them", flush=True)
         return interrupt.status()
     elapsed = (time.time() - t0) / 60
-    if time_up or no_time:
+    if time_up or no_time or stopped:  # stopped: by the time limit, or early for a run that fits
         done = sum(r.finished() for r in runs)  # with the runs another sweep finished meanwhile
         elsewhere = [r for r in runs if not r.finished() and r not in failed + stopped and held_elsewhere(r)]
         left = [r for r in runs if not r.finished() and r not in failed + stopped + elsewhere]
