@@ -528,7 +528,17 @@ def make_env(env_id: str, render_mode=None):
                 raise
             sys.exit(f"error: --env-id {env_id} needs {name}.py next to this script")
         return module.parallel_env(continuous_actions=True, render_mode=render_mode, **kwargs)
-    module = importlib.import_module(f"mpe2.{env_id}")
+    try:
+        module = importlib.import_module(f"mpe2.{env_id}")
+    except ModuleNotFoundError as missing:
+        if missing.name != f"mpe2.{env_id}":
+            raise
+        from importlib.metadata import version
+
+        sys.exit(
+            f"error: --env-id {env_id}: mpe2 {version('mpe2')} has no such task (mpe2 1.2 renamed "
+            "simple_spread_v3 and simple_tag_v3 to _v4); install requirements.txt's mpe2<1.2"
+        )
     return module.parallel_env(continuous_actions=True, max_cycles=MAX_CYCLES, render_mode=render_mode)
 
 

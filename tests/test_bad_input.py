@@ -191,3 +191,24 @@ def test_every_numeric_flag_refuses_non_finite_and_out_of_range_values(script):
 def test_scientific_notation_for_step_counts(tmp_path):
     flags = TINY[2:] + ["--total-timesteps", "3e2"]
     assert "done: 300 steps" in run_script("matd3.py", flags, tmp_path).stdout
+
+
+# run a script with mpe2.simple_spread_v3 missing, as under mpe2 1.2 (which renamed it simple_spread_v4)
+WITHOUT_SPREAD_V3 = """import runpy, sys
+class Missing:
+    def find_spec(self, name, path=None, target=None):
+        if name == "mpe2.simple_spread_v3":
+            raise ModuleNotFoundError(f"No module named '{name}'", name=name)
+sys.meta_path.insert(0, Missing())
+sys.argv = sys.argv[1:]
+runpy.run_path(sys.argv[0], run_name="__main__")
+"""
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_an_mpe2_without_the_task_is_one_line(script, tmp_path):
+    """mpe2 1.2 renamed simple_spread_v3: a script run against it says so in one line and names the pin."""
+    out = subprocess.run([sys.executable, "-c", WITHOUT_SPREAD_V3, os.path.join(ROOT, script), *TINY,
+                          "--env-id", "simple_spread_v3"], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 1 and "Traceback" not in out.stderr, out.stderr
+    assert out.stderr.strip().startswith("error: --env-id simple_spread_v3: mpe2 ") and "mpe2<1.2" in out.stderr

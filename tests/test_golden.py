@@ -5,15 +5,17 @@ refactor that changes any of them fails here. Regenerate only on purpose, after 
 meant to change the numbers, with `GOLDEN_REGEN=1 python -m pytest tests/test_golden.py`, and say
 why in the commit.
 
-Exact equality holds on the machine kind the goldens were written on (the CPU capability torch
-reports, stored with them). On a CPU with other vector kernels float sums may round differently,
-so there the check is a close match (rtol 1e-3), which still catches a changed RNG stream or a
-changed equation: both move the returns by far more than that.
+Exact equality holds only on the CPU kind a golden was written on (the capability torch reports:
+AVX512, AVX2, ...): on another kind the vector kernels round float sums differently and training
+amplifies that at once (measured between AVX512 goldens and an AVX2 machine: up to 0.5% at the first
+evaluation, 39% at the third), so no tolerance separates rounding from a real change. Hence one
+golden per kind, `<case>.<capability>.json`, each written from the same commit's code; on a kind
+with none the test is skipped and says how to write one. Write one only for code that passes the
+goldens of an existing kind, so that all of them pin the same maths.
 """
 import json
 import os
 
-import numpy as np
 import pytest
 import torch
 from helpers import run_dir, run_script, tb_scalars
@@ -41,12 +43,20 @@ def golden_run(script, flags, cwd):
     return {"eval_csv": eval_csv, "final_losses": losses}
 
 
+def golden_path(name, capability):
+    return os.path.join(GOLDEN_DIR, f"{name}.{capability}.json")
+
+
 @pytest.mark.parametrize("name", sorted(CASES))
 def test_golden_run_reproduces(name, tmp_path):
     script, flags = CASES[name]
-    got = golden_run(script, flags, tmp_path)
-    path = os.path.join(GOLDEN_DIR, f"{name}.json")
     capability = torch.backends.cpu.get_cpu_capability()
+    path = golden_path(name, capability)
+    if not os.environ.get("GOLDEN_REGEN") and not os.path.exists(path):
+        kinds = sorted(f.split(".")[1] for f in os.listdir(GOLDEN_DIR) if f.startswith(f"{name}."))
+        pytest.skip(f"no golden for CPU kind {capability} (there are: {', '.join(kinds)}); write one with "
+                    "GOLDEN_REGEN=1 from code that passes on one of those")
+    got = golden_run(script, flags, tmp_path)
     if os.environ.get("GOLDEN_REGEN"):
         with open(path, "w") as f:
             json.dump({"script": script, "flags": flags, "cpu_capability": capability, "torch": torch.__version__,
@@ -55,42 +65,17 @@ def test_golden_run_reproduces(name, tmp_path):
     with open(path) as f:
         want = json.load(f)
     assert want["flags"] == flags, "the golden was written with other flags: regenerate it on purpose"
-    compare(got, want, exact=capability == want["cpu_capability"])
+    assert want["cpu_capability"] == capability
+    assert got["eval_csv"] == want["eval_csv"]
+    assert got["final_losses"] == want["final_losses"]
 
 
-def eval_rows(text):
-    return np.array([[float(v) for v in line.split(",")] for line in text.splitlines()[1:]])
-
-
-def compare(got, want, exact):
-    """Exact equality on the goldens' machine kind; elsewhere every number within rtol 1e-3."""
-    if exact:
-        assert got["eval_csv"] == want["eval_csv"]
-        assert got["final_losses"] == want["final_losses"]
-        return
-    # other vector kernels: float sums may round differently
-    assert got["eval_csv"].splitlines()[0] == want["eval_csv"].splitlines()[0]
-    np.testing.assert_allclose(eval_rows(got["eval_csv"]), eval_rows(want["eval_csv"]), rtol=1e-3)
-    assert sorted(got["final_losses"]) == sorted(want["final_losses"])
-    tags = sorted(want["final_losses"])
-    np.testing.assert_allclose([got["final_losses"][t] for t in tags], [want["final_losses"][t] for t in tags],
-                               rtol=1e-3)
-
-
-def scaled(golden, factor):
-    """A golden with every eval.csv number after the step column and every loss times factor."""
-    lines = golden["eval_csv"].splitlines()
-    rows = [",".join([r.split(",")[0]] + [repr(float(v) * factor) for v in r.split(",")[1:]]) for r in lines[1:]]
-    return {"eval_csv": "\n".join([lines[0], *rows]) + "\n",
-            "final_losses": {k: v * factor for k, v in golden["final_losses"].items()}}
-
-
-def test_close_match_on_another_cpu_kind_compares_numbers():
-    """The branch other CPUs take (not this machine's): a rounding-sized difference passes, a 1% one fails."""
-    with open(os.path.join(GOLDEN_DIR, "matd3_ahd.json")) as f:
-        want = json.load(f)
-    compare(scaled(want, 1 + 1e-6), want, exact=False)
-    with pytest.raises(AssertionError):
-        compare(scaled(want, 1 + 1e-6), want, exact=True)
-    with pytest.raises(AssertionError):
-        compare(scaled(want, 1.01), want, exact=False)
+def test_every_cpu_kind_has_a_golden_of_every_case():
+    """A kind's goldens come as a set (a case added later gets one for every kind there is)."""
+    files = os.listdir(GOLDEN_DIR)
+    kinds = {f.split(".")[1] for f in files}
+    assert kinds and files and all(f.endswith(".json") and f.count(".") == 2 for f in files)
+    for kind in kinds:
+        for name in CASES:
+            with open(golden_path(name, kind)) as f:
+                assert json.load(f)["cpu_capability"] == kind
