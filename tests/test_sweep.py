@@ -374,15 +374,21 @@ def test_stop_after_margin_and_units(tmp_path):
     assert sweep.predicted_seconds(run, slow_elsewhere) == 150  # the slowest on its own env id first
 
 
+def eight_runs(tmp_path):
+    """Two env ids x two labels x seeds 1-2 of 900 steps each, in the sweep's seed order, and speeds that give
+    them 300 s (short/a), 450 s (short/b), 600 s (long/b) and 900 s (long/a)."""
+    path = tmp_path / "sweep.json"
+    path.write_text(json.dumps({"out": str(tmp_path / "out"), "algorithms": {"a": ["matd3.py"], "b": ["matd3.py"]},
+                                "env_ids": ["short", "long"], "seeds": [1, 2], "flags": LONG}))
+    queue = sorted(sweep.plan(sweep.load_sweep(str(path)), str(tmp_path / "out"), str(tmp_path / "s")),
+                   key=lambda r: r.seed)
+    return queue, {("short", "a"): 3.0, ("short", "b"): 2.0, ("long", "a"): 1.0, ("long", "b"): 1.5}
+
+
 def test_stop_after_picks_the_longest_run_that_fits_of_the_lowest_seed(tmp_path):
     """Seed order first; within a seed the longest run that fits (long runs at the start of the time, short ones
     at its end); None where nothing fits."""
-    path = tmp_path / "sweep.json"
-    path.write_text(json.dumps({"out": str(tmp_path / "out"), "algorithms": {"a": ["matd3.py"], "b": ["matd3.py"]},
-                                "env_ids": ["short", "long"], "seeds": [1, 2], "flags": LONG}))  # 900 steps each
-    queue = sorted(sweep.plan(sweep.load_sweep(str(path)), str(tmp_path / "out"), str(tmp_path / "s")),
-                   key=lambda r: r.seed)
-    rates = {("short", "a"): 3.0, ("short", "b"): 2.0, ("long", "a"): 1.0, ("long", "b"): 1.5}  # 300-900 s
+    queue, rates = eight_runs(tmp_path)
     name = lambda r: r and r.name  # noqa: E731
     assert name(sweep.pick(queue, rates, 1000)) == os.path.join("long", "a", "seed1")  # 900 s, the longest
     assert name(sweep.pick(queue, rates, 800)) == os.path.join("long", "b", "seed1")  # 600 s
@@ -586,12 +592,7 @@ def test_live_rate_waits_out_the_stale_rows_of_a_resumed_run(tmp_path, monkeypat
 
 def test_dry_run_plans_the_starts_as_the_sweep_picks(tmp_path):
     """--dry-run --stop-after: the runs each worker would start, and when, by the predicted times."""
-    path = tmp_path / "sweep.json"
-    path.write_text(json.dumps({"out": str(tmp_path / "out"), "algorithms": {"a": ["matd3.py"], "b": ["matd3.py"]},
-                                "env_ids": ["short", "long"], "seeds": [1, 2], "flags": LONG}))  # 900 steps each
-    queue = sorted(sweep.plan(sweep.load_sweep(str(path)), str(tmp_path / "out"), str(tmp_path / "s")),
-                   key=lambda r: r.seed)
-    rates = {("short", "a"): 3.0, ("short", "b"): 2.0, ("long", "a"): 1.0, ("long", "b"): 1.5}  # 300-900 s
+    queue, rates = eight_runs(tmp_path)
     starts = sweep.planned_starts(queue, rates, 2, 1000)
     # worker 1: long/a (900 s) at 0; worker 2: long/b (600 s) at 0, then at 600 short/a (330 s with the margin
     # fits in 400, short/b's 495 does not); at 900 nothing fits in 100 s
