@@ -298,7 +298,7 @@ def test_bad_sweep_flags(tmp_path):
     path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1])
     for argv, expected in ((["--workers", "0"], "--workers"), (["--checkpoint-every", "0"], "--checkpoint-every"),
                            (["--stop-after", "0"], "--stop-after"), (["--stop-after", "nan"], "--stop-after"),
-                           (["--stop-after", "5", "--backend", "slurm"], "--stop-after")):
+                           (["--stop-after", "5", "--backend", "slurm"], "--stop-after"), (["--fill"], "--fill")):
         with pytest.raises(SystemExit, match=expected):
             sweep.main([path, *argv])
 
@@ -600,6 +600,57 @@ def test_dry_run_plans_the_starts_as_the_sweep_picks(tmp_path):
         os.path.join("long", "a", "seed1"): 0, os.path.join("long", "b", "seed1"): 0,
         os.path.join("short", "a", "seed1"): 600}
     assert len(starts) == 8 and sweep.planned_starts(queue, {}, 2, 1000) == {}
+
+
+def test_fill_picks_the_furthest_begun_run_else_the_longest_of_the_lowest_seed(tmp_path):
+    queue, rates = eight_runs(tmp_path)
+    assert sweep.fill_pick(queue, rates).name == os.path.join("long", "a", "seed1")  # 900 s, the longest of seed 1
+    assert sweep.fill_pick(queue[4:], rates).name == os.path.join("long", "a", "seed2")
+    queue[6].start_step, queue[7].start_step = 300, 450  # begun in an earlier sweep: their work goes on first
+    assert sweep.fill_pick(queue, rates) is queue[7]
+    assert sweep.fill_pick([], rates) is None
+
+
+def test_dry_run_plans_the_fill_of_the_idle_workers(tmp_path, monkeypatch):
+    """--dry-run --stop-after 1300 s --fill on two workers: the runs that fit as without --fill; then each worker
+    that nothing fits with at least FILL_MIN_SECONDS left is filled until the limit, seed 2's longest first."""
+    monkeypatch.setattr(sweep, "FILL_MIN_SECONDS", 60)
+    queue, rates = eight_runs(tmp_path)
+    fills = set()
+    starts = sweep.planned_starts(queue, rates, 2, 1300, fills)
+    # long/a 0-900 and long/b 0-600 (seed 1's two longest), short/b 600-1050, short/a 900-1200; at 1050 (250 s
+    # left) and 1200 (100 s) no seed-2 run fits (the shortest needs 330 s): long/a and long/b of seed 2 fill them
+    names = {os.path.join(e, label, f"seed{k}"): v for (e, label, k), v in {
+        ("long", "a", 1): 0, ("long", "b", 1): 0, ("short", "b", 1): 600, ("short", "a", 1): 900,
+        ("long", "a", 2): 1050, ("long", "b", 2): 1200}.items()}
+    assert {k: v for k, v in starts.items() if v is not None} == names
+    assert fills == {os.path.join("long", "a", "seed2"), os.path.join("long", "b", "seed2")}
+    assert {k for k, v in sweep.planned_starts(queue, rates, 2, 1300).items() if v is not None} == set(names) - fills
+    assert "to fill its worker until the limit" in sweep.predicted_text(queue[7], rates, starts, fills)
+
+
+def test_fill_trains_a_run_that_cannot_finish_until_the_limit(tmp_path, monkeypatch, capsys):
+    """--fill: the one run needs 100 s and 1 s is left; it is started anyway, the limit stops it with its checkpoint
+    (one SIGTERM) and the sweep returns 75. Without --fill it is left for later at once (exit 0)."""
+    rates = {(ENV, "matd3"): 3.0}  # 300 steps: 100 s
+    monkeypatch.setattr(sweep, "FILL_MIN_SECONDS", 0.5)
+    monkeypatch.setattr(signal, "signal", lambda *a: None)  # run_all in a thread: no handlers to install there
+    runs, started = fake_sweep(tmp_path, monkeypatch, [1], rates=rates)
+    cli = argparse.Namespace(workers=1, stop_after=1 / 60, checkpoint_every=100, fill=True)
+    t0 = time.time()
+    assert within(30, lambda: sweep.run_all(runs, list(runs), str(tmp_path / "out"), rates, cli, t0)) == 75
+    assert started == runs and runs[0].proc.sigterms == 1 and runs[0].proc.asked_at - t0 >= 0.9
+    out = capsys.readouterr().out
+    assert re.search(r"seed1: cannot finish in the 0\.\d min left \(needs about 1\.\d min\); started to fill", out), out
+    assert out.strip().endswith(": 0 done, 0 failed, 1 stopped (checkpoints kept); rerun to go on"), out
+    runs, started = fake_sweep(tmp_path, monkeypatch, [1], rates=rates)
+    cli.fill = False
+    assert within(30, lambda: sweep.run_all(runs, list(runs), str(tmp_path / "out"), rates, cli)) == 0
+    assert started == [] and "1 run left for a later sweep" in capsys.readouterr().out
+    runs, started = fake_sweep(tmp_path, monkeypatch, [1], rates=rates)
+    cli.fill, cli.stop_after = True, 0.4 / 60  # less than FILL_MIN_SECONDS left: nothing is started
+    assert within(30, lambda: sweep.run_all(runs, list(runs), str(tmp_path / "out"), rates, cli)) == 0
+    assert started == []
 
 
 @pytest.mark.parametrize("ctrl_c_at", [0.2, 0.6])

@@ -52,6 +52,14 @@ limit: the stopped trainings still write their checkpoints, replay buffer includ
 if a run failed, else 75 if the time limit stopped a training, else 0 (runs may be left for later;
 the last line says how many).
 
+`--stop-after MIN --fill`: a worker that no queued run fits in the time left does not idle: it
+starts the run with the most steps done (a checkpoint from an earlier sweep), else the longest of the
+lowest seed, and the time limit stops it with its checkpoint. Where the scratch folder outlives the
+session (the next sweep on the same machine finds it), a run longer than any one session's time is
+finished this way, a piece per session; where it does not, only otherwise idle time is lost. A
+filling run gives its worker up, with its checkpoint, to a queued run that fits (a speed measured
+since may make one fit).
+
 On a Slurm cluster, the same sweep file with one flag (`--backend local`, the default, is the above):
 
     python tools/sweep.py sweeps/paper_first.json --backend slurm --partition cpu --time-limit 240
@@ -373,6 +381,23 @@ def pick(queue, rates, seconds_left):
     return max((r for r in fitting if r.seed == seed), key=lambda r: predicted_seconds(r, rates) or 0)
 
 
+FILL_MIN_SECONDS = 300  # --fill: no run is started to fill a worker with less time left than this
+
+
+def fill_pick(queue, rates):
+    """--fill's choice for a worker no queued run fits: the run with the most steps done (a checkpoint of an earlier
+    sweep: its work goes on), else the longest of the lowest seed (as pick: the long runs need the sessions most);
+    None where the queue holds nothing another sweep is not training."""
+    queue = [r for r in queue if not held_elsewhere(r)]
+    if not queue:
+        return None
+    begun = [r for r in queue if r.start_step]
+    if begun:
+        return max(begun, key=lambda r: r.start_step / r.total)
+    seed = min(r.seed for r in queue)
+    return max((r for r in queue if r.seed == seed), key=lambda r: predicted_seconds(r, rates) or 0)
+
+
 def left_for_later(queue, rates, seconds_left):
     """The line saying which runs --stop-after leaves for a later sweep, and why (not those another sweep trains)."""
     queue = [r for r in queue if not held_elsewhere(r)]
@@ -542,6 +567,10 @@ def main(argv=None):
     parser.add_argument("--stop-after", type=float, default=None, metavar="MIN",
                         help="local backend: start only runs predicted to finish within MIN minutes (from the measured "
                         "speed, 10%% margin); at MIN minutes stop the running ones with their checkpoints")
+    parser.add_argument("--fill", action="store_true",
+                        help="with --stop-after: a worker that no queued run fits starts one anyway (the furthest "
+                        "begun, else the longest of the lowest seed), stopped at MIN minutes with its checkpoint for a "
+                        "later sweep on this machine")
     parser.add_argument("--dry-run", action="store_true",
                         help="print what would run (or be submitted), and from which step, and exit")
     parser.add_argument("--backend", choices=["local", "slurm"], default="local",
@@ -573,6 +602,8 @@ def main(argv=None):
         sys.exit("error: --checkpoint-every must be at least 1")
     if cli.stop_after is not None and not cli.stop_after > 0:  # also NaN
         sys.exit("error: --stop-after must be a positive number of minutes")
+    if cli.fill and cli.stop_after is None:
+        sys.exit("error: --fill needs --stop-after MIN (it fills the workers until then)")
     if cli.stop_after is not None and cli.backend == "slurm":
         sys.exit("error: --stop-after is for the local backend; with --backend slurm use --time-limit")
     if cli.backend == "slurm":
@@ -607,13 +638,13 @@ def main(argv=None):
     print(f"{len(runs)} runs in {out}: {len(runs) - len(todo)} finished, 0 running, {text.replace('left', 'to run', 1)}; "
           f"{eta_text(left, rates, workers)} with {cli.workers} worker(s)", flush=True)
     if cli.dry_run:
-        starts = None
+        starts, fills = None, set() if cli.fill else None
         if cli.stop_after is not None:
-            starts = planned_starts(todo, rates, cli.workers, cli.stop_after * 60)
+            starts = planned_starts(todo, rates, cli.workers, cli.stop_after * 60, fills)
             if not rates:
                 print(NO_SPEED, flush=True)
         for r in todo:
-            print(f"{r.name}: {how_it_starts(r)}{predicted_text(r, rates, starts)} (scratch {r.work_dir})")
+            print(f"{r.name}: {how_it_starts(r)}{predicted_text(r, rates, starts, fills or ())} (scratch {r.work_dir})")
         return 0
     os.makedirs(out, exist_ok=True)
     record_sweep_file(cli.sweep, out, runs)
@@ -639,9 +670,9 @@ def record_sweep_file(path, out, runs):
     shutil.copy(path, target)
 
 
-def predicted_text(run, rates, starts=None):
-    """', about N min' of a dry run's line; with --stop-after's planned starts, when it would start or that it would
-    be left for a later sweep."""
+def predicted_text(run, rates, starts=None, fills=()):
+    """', about N min' of a dry run's line; with --stop-after's planned starts, when it would start (and whether to
+    fill a worker until the limit, --fill) or that it would be left for a later sweep."""
     need = predicted_seconds(run, rates)
     if need is None:
         return ""
@@ -649,13 +680,17 @@ def predicted_text(run, rates, starts=None):
         return f", about {minutes(need)}"
     if starts.get(run.name) is None:
         return f", about {minutes(need)}, left for a later sweep by --stop-after"
+    if run.name in fills:
+        return (f", about {minutes(need)}, would start at +{minutes(starts[run.name])} to fill its worker until the "
+                "limit (stopped there with its checkpoint)")
     return f", about {minutes(need)}, would start at +{minutes(starts[run.name])}"
 
 
-def planned_starts(todo, rates, workers, seconds):
+def planned_starts(todo, rates, workers, seconds, fills=None):
     """--dry-run --stop-after: when each run would start (seconds after the sweep's start) if the predicted times
     held, by the sweep's own choice (pick) on `workers` workers; None for a run left for a later sweep. {} where no
-    speed is measured (nothing to plan by)."""
+    speed is measured (nothing to plan by). fills: a set to collect the runs --fill starts (each holds its worker
+    until the limit); None without --fill."""
     if not rates:
         return {}
     starts = {r.name: None for r in todo}
@@ -663,6 +698,13 @@ def planned_starts(todo, rates, workers, seconds):
     while queue and free:
         free.sort()
         run = pick(queue, rates, seconds - free[0])
+        if run is None and fills is not None and seconds - free[0] >= FILL_MIN_SECONDS:
+            run = fill_pick(queue, rates)
+            if run is not None:
+                queue.remove(run)
+                starts[run.name], free[0] = free[0], seconds
+                fills.add(run.name)
+                continue
         if run is None:  # nothing fits in what this worker has left; the others have less
             break
         queue.remove(run)
@@ -711,6 +753,14 @@ def run_all(runs, todo, out, rates, cli, t0=None):
                 run = queue.pop(0)
             else:
                 run = pick(queue, here(), deadline - now())
+                if run is None and getattr(cli, "fill", False) and deadline - now() >= FILL_MIN_SECONDS:
+                    run = fill_pick(queue, here())  # none fits: it trains until the limit, for a later sweep
+                    if run is not None:
+                        need = predicted_seconds(run, here())
+                        print(f"{run.name}: cannot finish in the {minutes(deadline - now())} left"
+                              + (f" (needs about {minutes(need)})" if need is not None else "")
+                              + "; started to fill its worker, the limit stops it with its checkpoint (--fill)",
+                              flush=True)
                 if run is None:  # none fits now; one may once a finished run refines the speeds, or none ever
                     if not running:
                         print(left_for_later(queue, here(), deadline - now()), flush=True)
