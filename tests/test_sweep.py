@@ -193,6 +193,14 @@ def test_progress_counts_runs_that_another_sweep_is_training(tmp_path, capsys):
     assert not sweep.held_elsewhere(runs[0])  # released
 
 
+def test_progress_does_not_count_a_run_another_sweep_finished(tmp_path):
+    """A run the other sweep finished since this one planned is neither left nor in the ETA."""
+    path, scratch, runs = two_seed_sweep(tmp_path)
+    runs[0].finished = lambda: True
+    text, left, workers = sweep.left_text(runs, 1)
+    assert text == "1 left" and [r for r, _ in left] == runs[1:] and workers == 1
+
+
 def test_last_line_counts_the_runs_left_to_another_sweep(tmp_path, capsys):
     """A sweep that trained its share while another sweep still trains a run says so in its last line (and exits 0,
     so a chain of sweep files goes on); it does not call the file finished."""

@@ -318,8 +318,9 @@ def held_elsewhere(run):
 
 def left_text(queue, workers):
     """'K left[, J of them running in another sweep]; ETA': the other sweeps' runs count as workers beside ours."""
+    queue = [r for r in queue if not r.finished()]  # not those another sweep finished since this one planned
     elsewhere = [r for r in queue if held_elsewhere(r)]
-    left = [(r, 0 if r.finished() else r.total - progress(r)) for r in queue]
+    left = [(r, r.total - progress(r)) for r in queue]
     text = f"{len(queue)} left" + (f", {len(elsewhere)} of them running in another sweep" if elsewhere else "")
     return text, left, workers + len(elsewhere)
 
