@@ -616,7 +616,65 @@ def test_fill_picks_the_furthest_begun_run_else_the_longest_of_the_lowest_seed(t
     assert sweep.fill_pick(queue[4:], rates).name == os.path.join("long", "a", "seed2")
     queue[6].start_step, queue[7].start_step = 300, 450  # begun in an earlier sweep: their work goes on first
     assert sweep.fill_pick(queue, rates) is queue[7]
+    queue[6].total = 400  # the most done by the share of its budget (3/4), not by steps
+    assert sweep.fill_pick(queue, rates) is queue[6]
+    with held_by_another_sweep(queue[6]), held_by_another_sweep(queue[7]), held_by_another_sweep(queue[2]):
+        assert sweep.fill_pick(queue, rates).name == os.path.join("long", "b", "seed1")  # none another sweep holds
     assert sweep.fill_pick([], rates) is None
+
+
+def fill_sweep(tmp_path, monkeypatch, totals, done_s, workers):
+    """--fill with fake trainings: seeds 1..len(totals) with those budgets, going 100 steps/s here; the measured
+    speed is 10 steps/s until the first run finishes, then 100 (so runs of 100 steps fit in what is left of the 6 s
+    limit, and runs of 1000 never); seed k finishes after done_s[k] seconds (the others run until stopped). start()
+    skips a run another sweep holds, as the real one does."""
+    runs, started = fake_sweep(tmp_path, monkeypatch, list(range(1, len(totals) + 1)), stop_s=0.05,
+                               done_s=lambda r: done_s.get(r.seed))
+    for r, total in zip(runs, totals):
+        r.total = total
+    monkeypatch.setattr(sweep, "known_rates", lambda out: {(ENV, "matd3"): 100.0})  # read after a run finishes
+    fake_start = sweep.start
+    monkeypatch.setattr(sweep, "start", lambda run, every: None if sweep.held_elsewhere(run) else fake_start(run, every))
+    slow_here(monkeypatch, steps_per_second=100)
+    monkeypatch.setattr(sweep, "FILL_MIN_SECONDS", 0.5)
+    cli = argparse.Namespace(workers=workers, stop_after=6 / 60, checkpoint_every=100, fill=True)
+    return runs, started, {(ENV, "matd3"): 10.0}, cli
+
+
+def test_a_queued_run_that_fits_stops_one_filling_run_not_all(tmp_path, monkeypatch, capsys):
+    """3 workers: seed 1 (10 steps) fits; seeds 2 and 3 (1000 steps) fill the other two. Once seed 1 is done the speed
+    is 100 steps/s and seeds 4 and 5 (100 steps) fit: seed 4 takes seed 1's worker, and one filling run gives its
+    worker to seed 5; the other fills its worker until the limit."""
+    runs, started, rates, cli = fill_sweep(tmp_path, monkeypatch, [10, 1000, 1000, 100, 100],
+                                           {1: 0.5, 4: 0.5, 5: 0.5}, workers=3)
+    t0 = time.time()
+    assert within(30, lambda: sweep.run_all(runs, list(runs), str(tmp_path / "out"), rates, cli, t0)) == 75
+    out = capsys.readouterr().out
+    assert out.count("to leave its worker to a run that fits") == 1 and {4, 5} <= {r.seed for r in started}, out
+    assert out.count("started to fill its worker") >= 2, out
+
+
+def test_a_queued_run_another_sweep_holds_does_not_stop_a_filling_run(tmp_path, monkeypatch, capsys):
+    """2 workers: seed 1 (10 steps) fits, seed 2 (1000 steps) fills. Once seed 1 is done, seed 3 (100 steps) takes
+    its worker; seed 4 (100 steps) would fit too, but another sweep trains it: seed 2 is not stopped for it."""
+    runs, started, rates, cli = fill_sweep(tmp_path, monkeypatch, [10, 1000, 100, 100], {1: 0.5, 3: 0.5}, workers=2)
+    t0 = time.time()
+    with held_by_another_sweep(runs[3]):
+        assert within(30, lambda: sweep.run_all(runs, list(runs), str(tmp_path / "out"), rates, cli, t0)) == 75
+    out = capsys.readouterr().out
+    assert runs[1].proc.sigterms == 1 and runs[1].proc.asked_at - t0 >= 5.5 and "stopped now" not in out, out
+
+
+def test_a_filling_run_that_gave_way_fills_a_worker_again(tmp_path, monkeypatch, capsys):
+    """2 workers: seed 2 (1000 steps) fills, gives its worker to seed 4 once that fits, and when seeds 3 and 4 are
+    done it fills a worker again (its checkpoint: the most done) until the limit stops it."""
+    runs, started, rates, cli = fill_sweep(tmp_path, monkeypatch, [10, 1000, 100, 100], {1: 0.5, 3: 0.5, 4: 0.5},
+                                           workers=2)
+    t0 = time.time()
+    assert within(30, lambda: sweep.run_all(runs, list(runs), str(tmp_path / "out"), rates, cli, t0)) == 75
+    out = capsys.readouterr().out
+    assert [r.seed for r in started].count(2) == 2 and runs[1].proc.asked_at - t0 >= 5.5, out
+    assert out.strip().endswith(": 3 done, 0 failed, 1 stopped (checkpoints kept); rerun to go on"), out
 
 
 def test_dry_run_plans_the_fill_of_the_idle_workers(tmp_path, monkeypatch):
@@ -649,7 +707,8 @@ def test_fill_trains_a_run_that_cannot_finish_until_the_limit(tmp_path, monkeypa
     assert within(30, lambda: sweep.run_all(runs, list(runs), str(tmp_path / "out"), rates, cli, t0)) == 75
     assert started == runs and runs[0].proc.sigterms == 1 and runs[0].proc.asked_at - t0 >= 0.9
     out = capsys.readouterr().out
-    assert re.search(r"seed1: cannot finish in the 0\.\d min left \(needs about 1\.\d min\); started to fill", out), out
+    assert re.search(r"seed1: does not fit in the 0\.\d min left \(needs about 1\.\d min, 1\.\d min with the margin\); "
+                     r"started to fill", out), out
     assert out.strip().endswith(": 0 done, 0 failed, 1 stopped (checkpoints kept); rerun to go on"), out
     runs, started = fake_sweep(tmp_path, monkeypatch, [1], rates=rates)
     cli.fill = False

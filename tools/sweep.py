@@ -58,7 +58,7 @@ lowest seed, and the time limit stops it with its checkpoint. Where the scratch 
 session (the next sweep on the same machine finds it), a run longer than any one session's time is
 finished this way, a piece per session; where it does not, only otherwise idle time is lost. A
 filling run gives its worker up, with its checkpoint, to a queued run that fits (a speed measured
-since may make one fit).
+since may make one fit; one filling run per such run), and may fill a worker again later.
 
 On a Slurm cluster, the same sweep file with one flag (`--backend local`, the default, is the above):
 
@@ -739,6 +739,7 @@ def run_all(runs, todo, out, rates, cli, t0=None):
     # --stop-after: first evaluations (live_rate); the speed here over the measured speeds (at most 1); when checked
     marks, factor, shown, checked = {}, None, None, 0.0
     measured, here_pairs = dict(rates), set()  # the speeds as the sweep started; the pairs finished in this sweep
+    filling, early = set(), set()  # --fill: the runs started to fill a worker; the runs stopped early for another
 
     def here():  # the speeds as this machine runs them now: those measured elsewhere scaled, its own as they are
         return {k: v if k in here_pairs or not factor else v * factor for k, v in rates.items()}
@@ -758,10 +759,12 @@ def run_all(runs, todo, out, rates, cli, t0=None):
                     run = fill_pick(queue, here())  # none fits: it trains until the limit, for a later sweep
                     if run is not None:
                         need = predicted_seconds(run, here())
-                        print(f"{run.name}: cannot finish in the {minutes(deadline - now())} left"
-                              + (f" (needs about {minutes(need)})" if need is not None else "")
+                        print(f"{run.name}: does not fit in the {minutes(deadline - now())} left"
+                              + (f" (needs about {minutes(need)}, {minutes(need * TIME_MARGIN)} with the margin)"
+                                 if need is not None else "")
                               + "; started to fill its worker, the limit stops it with its checkpoint (--fill)",
                               flush=True)
+                        filling.add(run.name)
                 if run is None:  # none fits now; one may once a finished run refines the speeds, or none ever
                     if not running:
                         print(left_for_later(queue, here(), deadline - now()), flush=True)
@@ -788,12 +791,23 @@ def run_all(runs, todo, out, rates, cli, t0=None):
                     shown = factor
                     print(f"--stop-after: trainings here run at {factor:.2f}x the measured speeds; predictions use "
                           "that from now on", flush=True)
-            for r, v in live:  # one that cannot finish in time gives its worker to a queued run that can
-                need, left = (r.total - progress(r)) / v, deadline - now()
-                if need > TIME_MARGIN * left and pick(queue, here(), left) is not None:
+            # one that cannot finish in time gives its worker to a queued run that can: one run each, the runs
+            # another sweep holds or finished left out, and those owed a worker by a training stopping already
+            startable, left = [q for q in queue if not held_elsewhere(q) and not q.finished()], deadline - now()
+            for _ in range(sum(r.proc in interrupt.asked for r in running)):
+                taker = pick(startable, here(), left) if startable else None
+                if taker is None:
+                    break
+                startable.remove(taker)
+            for r, v in sorted(live, key=lambda rv: rv[0].name not in filling):  # the filling runs give way first
+                need = (r.total - progress(r)) / v
+                taker = pick(startable, here(), left) if startable and need > TIME_MARGIN * left else None
+                if taker is not None:
+                    startable.remove(taker)
                     print(f"{r.name}: at its speed here ({v:.1f} steps/s) it needs about {minutes(need)} more, "
                           f"{minutes(left)} are left; stopped now with its checkpoint, to leave its worker to a run "
                           "that fits", flush=True)
+                    early.add(r.name)
                     ask_blocked(interrupt, [r.proc])
         if deadline is not None and not time_up and running and not interrupt.signals and now() >= deadline:
             time_up = True  # the trainings still running write their checkpoints and stop, as on a first Ctrl-C
@@ -807,6 +821,11 @@ def run_all(runs, todo, out, rates, cli, t0=None):
             done = sum(r.finished() for r in runs)  # with the runs another sweep finished meanwhile
             if state == "failed":
                 failed.append(run)
+            elif state == "stopped" and getattr(cli, "fill", False) and run.name in early and not time_up \
+                    and not interrupt.signals:  # --fill: it gave way to a run that fits, and may fill a worker again
+                early.discard(run.name)
+                run.start_step = run.checkpoint()[1]
+                queue.append(run)
             elif state == "stopped":
                 stopped.append(run)
             if state == "done" and run.start_step == 0:
