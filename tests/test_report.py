@@ -537,3 +537,11 @@ def test_episode_metric_intervals_stay_in_range_and_differences_by_hand(tmp_path
     assert f"| +0.433 [{mean - T975[2] * sd / math.sqrt(3):.3f}, 1.000] (dof 2.0) |" in wide, wide
     arrivals = text[text.index("final arrivals"):]
     assert f"| {env} | matd3 | 3 | 2.70 +- 0.30 | [{2.7 - 3 * half:.2f}, 3.00] |" in arrivals
+
+
+def test_no_improvement_table_without_a_baseline_beside_an_algorithm(tmp_path):
+    """A first stage-2 run alone (one baseline, nothing to hold it against): one line says so, no empty table."""
+    flat_run(tmp_path, "simple_speaker_listener_v4", "maddpg", 1, -16.0)
+    text = report_text(tmp_path)
+    assert "over the baselines (matd3, maddpg): none yet, no task has runs of an algorithm and of a baseline" in text
+    assert "| task | algorithm | vs matd3" not in text

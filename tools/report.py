@@ -498,6 +498,9 @@ def improvement_table(table, scale, baselines=BASELINES):
                 cells += ["", ""]
         if any(cells):
             lines.append(f"| {env} | {label} | " + " | ".join(cells) + " |")
+    if not methods:  # no algorithm has a baseline with runs on its task yet: no table, one line that says so
+        return [f"Improvement of the final {scale} over the baselines ({', '.join(baselines)}): none yet, no task "
+                "has runs of an algorithm and of a baseline.", ""]
     lines += ["", difference_note(methods), ""]
     return lines
 
