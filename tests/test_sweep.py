@@ -269,6 +269,12 @@ def test_interrupted_sweep_keeps_checkpoints_and_resumes_exactly(signum, tmp_pat
     assert sweep.main([b, "--scratch", str(tmp_path / "sb"), "--checkpoint-every", "300"]) == 0
     assert "resuming" in open(log[0]).read()
     assert eval_csv(seed1) == eval_csv(tmp_path / "a" / ENV / "matd3" / "seed1")
+    # each session's piece of the run says how long it took and on what machine; DONE is their sum
+    segments = (seed1 / "seconds").read_text().splitlines()
+    assert segments and all(line.split(" s on ", 1)[1] == f"{sweep.machine()}, 1 thread" for line in segments)
+    assert len(segments) == 2, segments
+    total = sum(float(line.split()[0]) for line in segments)
+    assert abs(float((seed1 / "DONE").read_text().split()[0]) - total) <= 1
 
 
 def test_raised_budget_extends_finished_runs(tmp_path, capsys):
@@ -306,9 +312,51 @@ def test_bad_sweep_flags(tmp_path):
     path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1])
     for argv, expected in ((["--workers", "0"], "--workers"), (["--checkpoint-every", "0"], "--checkpoint-every"),
                            (["--stop-after", "0"], "--stop-after"), (["--stop-after", "nan"], "--stop-after"),
-                           (["--stop-after", "5", "--backend", "slurm"], "--stop-after"), (["--fill"], "--fill")):
+                           (["--stop-after", "5", "--backend", "slurm"], "--stop-after"), (["--fill"], "--fill"),
+                           (["--threads", "0"], "--threads"), (["--threads", "2", "--backend", "slurm"], "--threads")):
         with pytest.raises(SystemExit, match=expected):
             sweep.main([path, *argv])
+
+
+def test_threads_reach_the_training_and_are_not_part_of_a_runs_identity(tmp_path, capsys):
+    scratch = ["--scratch", str(tmp_path / "s")]
+    path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1])
+    assert sweep.main([path, "--threads", "2", *scratch]) == 0
+    seed1 = tmp_path / "out" / ENV / "matd3" / "seed1"
+    command = json.loads((seed1 / "flags.json").read_text())["command"]
+    assert command[command.index("--threads") + 1] == "2"
+    assert (seed1 / "seconds").read_text().rstrip().endswith(", 2 threads")
+    assert sweep.segment_threads(str(seed1)) == [2]
+    capsys.readouterr()
+    assert sweep.main([path, *scratch]) == 0  # one thread now: the same run, finished, not trained again
+    assert "1 finished, 0 running, 0 to run" in capsys.readouterr().out
+    run = sweep.plan(sweep.load_sweep(path), str(tmp_path / "out"), str(tmp_path / "s"))[0]
+    run.threads = 3
+    resume = run.resume_command("ckpt.pt")
+    assert resume[resume.index("--threads") + 1] == "3" and resume[resume.index("--resume") + 1] == "ckpt.pt"
+
+
+def fake_published(folder, label, seconds, lines):
+    """A finished 300-step run of `label` in folder, DONE after `seconds`, with these lines in its `seconds` file
+    (None: no such file, as before the file named the threads)."""
+    run_dir = folder / ENV / label / "seed1"
+    (run_dir / "runs" / "r").mkdir(parents=True)
+    (run_dir / "runs" / "r" / "eval.csv").write_text("global_step,team_return\n300,-1.0\n")
+    (run_dir / "DONE").write_text(f"{seconds} s, 300 steps\n")
+    if lines is not None:
+        (run_dir / "seconds").write_text("".join(f"{line}\n" for line in lines))
+
+
+def test_speeds_come_from_runs_with_the_same_threads_first(tmp_path):
+    one, two = "100.0 s on a CPU, 2 cores, 1 thread", "60.0 s on a CPU, 2 cores, 2 threads"
+    fake_published(tmp_path / "stage1", "a", 100, ["100.0"])  # a line without threads: one thread
+    fake_published(tmp_path / "stage1", "b", 100, None)  # no seconds file: one thread
+    fake_published(tmp_path / "stage2", "a", 60, [two])
+    fake_published(tmp_path / "stage2", "c", 160, [one, two])  # mixed: counts for no thread count of its own
+    out = str(tmp_path / "stage2")
+    assert sweep.known_rates(out, 1) == {(ENV, "a"): 3.0, (ENV, "b"): 3.0, (ENV, "c"): 300 / 160}
+    assert sweep.known_rates(out, 2) == {(ENV, "a"): 5.0, (ENV, "b"): 3.0, (ENV, "c"): 300 / 160}
+    assert sweep.segment_threads(str(tmp_path / "stage2" / ENV / "c" / "seed1")) == [1, 2]
 
 
 # import a script as a module (not __main__) and parse a command line with its own parse_args
@@ -345,7 +393,7 @@ def test_stop_after_starts_only_the_runs_that_fit(tmp_path, capsys, monkeypatch)
     scratch folder dies with its time limit would lose it), and the sweep says so; with time enough it runs."""
     path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1, 2])
     scratch = ["--scratch", str(tmp_path / "s")]
-    monkeypatch.setattr(sweep, "known_rates", lambda out: {(ENV, "matd3"): 1.0})  # 300 s for a 300-step run
+    monkeypatch.setattr(sweep, "known_rates", lambda out, threads=1: {(ENV, "matd3"): 1.0})  # 300 s for a 300-step run
     assert sweep.main([path, *scratch, "--dry-run", "--stop-after", "1"]) == 0
     out = capsys.readouterr().out  # the dry run tells each run's predicted time, and that it cannot fit
     assert out.count("seed1: from step 0 to 300, about 5.0 min, left for a later sweep by --stop-after (") == 1, out
@@ -452,7 +500,7 @@ def fake_sweep(tmp_path, monkeypatch, seeds, stop_s=0.0, done_s=None, rates=None
 
     monkeypatch.setattr(sweep, "start", start)
     monkeypatch.setattr(sweep, "finish", finish)
-    monkeypatch.setattr(sweep, "known_rates", lambda out: rates or {})
+    monkeypatch.setattr(sweep, "known_rates", lambda out, threads=1: rates or {})
     return runs, started
 
 
@@ -632,7 +680,7 @@ def fill_sweep(tmp_path, monkeypatch, totals, done_s, workers):
                                done_s=lambda r: done_s.get(r.seed))
     for r, total in zip(runs, totals):
         r.total = total
-    monkeypatch.setattr(sweep, "known_rates", lambda out: {(ENV, "matd3"): 100.0})  # read after a run finishes
+    monkeypatch.setattr(sweep, "known_rates", lambda out, threads=1: {(ENV, "matd3"): 100.0})  # read after a run finishes
     fake_start = sweep.start
     monkeypatch.setattr(sweep, "start", lambda run, every: None if sweep.held_elsewhere(run) else fake_start(run, every))
     slow_here(monkeypatch, steps_per_second=100)

@@ -20,7 +20,8 @@ Where things live:
 - Once it has run to its `--total-timesteps`, its results are published to
   `<out>/<env_id>/<label>/seed<seed>/`: `flags.json` (its command), the script's `runs/<run_name>/`
   (eval.csv, TensorBoard events, the final model; no checkpoint), `stdout.log`, `mechanisms.csv`
-  (the aep/hsp/ddu scalars, read from TensorBoard) and last a `DONE` marker.
+  (the aep/hsp/ddu scalars, read from TensorBoard), `seconds` (a line per session that trained it: its wall
+  seconds and the CPU) and last a `DONE` marker (the seconds in all, the steps).
 
 A run is finished only when it has `DONE` and its eval.csv reaches the sweep's budget. A rerun of
 the same command skips finished runs, resumes unfinished ones from their latest checkpoint
@@ -99,6 +100,7 @@ import glob
 import hashlib
 import json
 import os
+import platform
 import re
 import shlex
 import shutil
@@ -177,11 +179,17 @@ class Run:
         self.name = os.path.join(env_id, label, f"seed{seed}")
         self.proc = self.log = self.lock = self.skipped = self.failure = None
         self.started = self.start_step = None
+        self.threads = 1  # torch threads of its training (--threads; not part of its identity)
 
     def command(self, checkpoint_every):
-        """The fresh-start command: the sweep's flags plus one thread, checkpoints and the saved model."""
-        return [sys.executable, os.path.join(ROOT, self.script), *self.args, "--threads", "1", "--save-model",
-                "--checkpoint-every", str(checkpoint_every), "--checkpoint-buffer"]
+        """The fresh-start command: the sweep's flags plus its threads, checkpoints and the saved model."""
+        return [sys.executable, os.path.join(ROOT, self.script), *self.args, "--threads", str(self.threads),
+                "--save-model", "--checkpoint-every", str(checkpoint_every), "--checkpoint-buffer"]
+
+    def resume_command(self, checkpoint):
+        """The command that goes on from a checkpoint (which holds every other flag) to the sweep's budget."""
+        return [sys.executable, os.path.join(ROOT, self.script), "--resume", checkpoint, "--env-id", self.env_id,
+                "--threads", str(self.threads), "--total-timesteps", str(self.total)]
 
     def finished(self):
         return os.path.exists(os.path.join(self.out_dir, "DONE")) and last_step(self.out_dir) == self.total
@@ -269,8 +277,9 @@ def why(error):
     return error.strerror or str(error)
 
 
-def measured_rate(out_dirs):
-    """Env steps per second of finished runs, {(env_id, label): steps/s}, from their DONE markers."""
+def measured_rate(out_dirs, threads=None):
+    """Env steps per second of finished runs, {(env_id, label): steps/s}, from their DONE markers; with `threads`,
+    only of the runs that trained with that many torch threads throughout."""
     rates = {}
     for done in glob.glob(os.path.join(out_dirs, "*", "*", "seed*", "DONE")):
         try:
@@ -278,6 +287,8 @@ def measured_rate(out_dirs):
         except (OSError, ValueError, IndexError):
             continue
         run_dir = os.path.dirname(done)
+        if threads is not None and set(segment_threads(run_dir)) != {threads}:
+            continue
         steps = last_step(run_dir)
         label_dir = os.path.dirname(run_dir)
         key = (os.path.basename(os.path.dirname(label_dir)), os.path.basename(label_dir))
@@ -286,14 +297,17 @@ def measured_rate(out_dirs):
     return {k: sum(v) / len(v) for k, v in rates.items()}
 
 
-def known_rates(out):
+def known_rates(out, threads=1):
     """measured_rate of `out`, and for (env id, label) pairs without a finished run there, of its sibling folders
-    (a new stage-2 folder borrows stage 1's speed; a rate is per env step, so the budget does not matter)."""
+    (a new stage-2 folder borrows stage 1's speed; a rate is per env step, so the budget does not matter). The
+    runs that trained with `threads` torch threads count first; a pair with none borrows its runs' speed with
+    another thread count."""
     rates = {}
-    for sibling in sorted(glob.glob(os.path.join(os.path.dirname(out), "*"))):
-        if os.path.isdir(sibling) and os.path.abspath(sibling) != os.path.abspath(out):
-            rates.update(measured_rate(sibling))
-    rates.update(measured_rate(out))
+    siblings = [d for d in sorted(glob.glob(os.path.join(os.path.dirname(out), "*")))
+                if os.path.isdir(d) and os.path.abspath(d) != os.path.abspath(out)]
+    for same in (None, threads):  # any thread count, then overridden by the runs with this one
+        for folder in [*siblings, out]:
+            rates.update(measured_rate(folder, same))
     return rates
 
 
@@ -487,8 +501,7 @@ def start(run, checkpoint_every):
         return None
     ckpt, step = run.checkpoint()
     if ckpt:
-        cmd = [sys.executable, os.path.join(ROOT, run.script), "--resume", ckpt, "--env-id", run.env_id,
-               "--threads", "1", "--total-timesteps", str(run.total)]
+        cmd = run.resume_command(ckpt)
         record_budget(run.work_dir, run.total, step)
     else:  # nothing to resume: from step 0
         for entry in os.listdir(run.work_dir):
@@ -528,15 +541,47 @@ def record_budget(work_dir, total, step):
     os.replace(path + ".tmp", path)
 
 
+def machine():
+    """The CPU this sweep trains on, as `seconds` records it: speeds differ by about 2x between the machines
+    this project has been lent, so a run's time means something only beside where it was measured."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return f"{line.split(':', 1)[1].strip()}, {os.cpu_count()} cores"
+    except OSError:
+        pass
+    return f"{platform.processor() or platform.machine() or 'an unknown CPU'}, {os.cpu_count()} cores"
+
+
+def record_segment(work_dir, seconds, threads):
+    """Append one session's piece of a run to its `seconds` file (published beside DONE): its wall seconds, the
+    machine and the training's torch threads; DONE's seconds are the sum of the lines (older files have the
+    seconds alone: those pieces trained with one thread)."""
+    with open(os.path.join(work_dir, "seconds"), "a") as f:
+        f.write(f"{seconds:.1f} s on {machine()}, {plural(threads, 'thread')}\n")
+
+
+def segment_threads(run_dir):
+    """The torch threads of each piece of a published run, from its `seconds` file (1 where a line does not say,
+    and for a run without the file)."""
+    try:
+        with open(os.path.join(run_dir, "seconds")) as f:
+            lines = [line for line in f if line.strip()]
+    except OSError:
+        return [1]
+    return [int(m.group(1)) if (m := re.search(r", (\d+) threads?$", line.strip())) else 1 for line in lines] or [1]
+
+
 def finish(run):
     """After the training exits: publish it if it reached its budget. Returns 'done', 'stopped' or 'failed'."""
     rc = run.proc.returncode
     run.log.close()
     seconds = time.time() - run.started
     if rc == 0 and last_step(run.work_dir) == run.total:
-        with open(os.path.join(run.work_dir, "seconds"), "a") as f:
-            f.write(f"{seconds:.1f}\n")
-        total_seconds = sum(float(x) for x in open(os.path.join(run.work_dir, "seconds")).read().split())
+        record_segment(run.work_dir, seconds, run.threads)
+        with open(os.path.join(run.work_dir, "seconds")) as f:  # one line per segment: "<s> s on <machine>"
+            total_seconds = sum(float(line.split()[0]) for line in f if line.strip())
         try:
             publish(run, total_seconds)
             state = "done"
@@ -549,8 +594,7 @@ def finish(run):
         state = "stopped" if rc == EXIT_STOPPED else "failed"
         run.failure = f"exit {rc}, see {run.work_dir}/stdout.log"
         if state == "stopped":
-            with open(os.path.join(run.work_dir, "seconds"), "a") as f:
-                f.write(f"{seconds:.1f}\n")
+            record_segment(run.work_dir, seconds, run.threads)
     run.lock.close()
     return state
 
@@ -561,6 +605,9 @@ def main(argv=None):
     parser.add_argument("sweep", nargs="?", help="the sweep file (JSON)")
     parser.add_argument("--workers", type=int, default=1,
                         help="runs at a time, one process (one core) each (local backend)")
+    parser.add_argument("--threads", type=int, default=1, metavar="T",
+                        help="torch threads of each training (local backend; default 1): with T > 1 one run is "
+                        "faster but --workers W runs use W x T cores")
     parser.add_argument("--out", default=None, help="output folder (default: the sweep file's 'out')")
     parser.add_argument("--scratch", default=None, help="where runs train and keep checkpoints (default: "
                         f"{default_scratch()}); with --backend slurm on a filesystem every node sees")
@@ -601,6 +648,13 @@ def main(argv=None):
         sys.exit("error: --workers must be at least 1")
     if cli.checkpoint_every < 1:
         sys.exit("error: --checkpoint-every must be at least 1")
+    if cli.threads < 1:
+        sys.exit("error: --threads must be at least 1")
+    if cli.threads != 1 and cli.backend == "slurm":
+        sys.exit("error: --threads is for the local backend; a Slurm task's training uses one thread")
+    if cli.backend == "local" and cli.workers * cli.threads > (os.cpu_count() or 1):
+        print(f"note: --workers {cli.workers} x --threads {cli.threads} is more torch threads than the "
+              f"{os.cpu_count()} cores here; the trainings will slow each other down", flush=True)
     if cli.stop_after is not None and not cli.stop_after > 0:  # also NaN
         sys.exit("error: --stop-after must be a positive number of minutes")
     if cli.fill and cli.stop_after is None:
@@ -634,7 +688,9 @@ def main(argv=None):
                  f"budget {beyond[0].total}; pass another --scratch (nothing was changed)")
     if cli.backend == "slurm":
         return slurm_submit(cli, sweep, runs, todo, out, scratch)
-    rates = known_rates(out)
+    for r in runs:
+        r.threads = cli.threads
+    rates = known_rates(out, cli.threads)
     text, left, workers = left_text(todo, cli.workers)
     print(f"{len(runs)} runs in {out}: {len(runs) - len(todo)} finished, 0 running, {text.replace('left', 'to run', 1)}; "
           f"{eta_text(left, rates, workers)} with {cli.workers} worker(s)", flush=True)
@@ -830,7 +886,7 @@ def run_all(runs, todo, out, rates, cli, t0=None):
                 stopped.append(run)
             if state == "done" and run.start_step == 0:
                 here_pairs.add((run.env_id, run.label))  # trained here from its start: its speed is this machine's
-            rates = known_rates(out) or rates
+            rates = known_rates(out, getattr(cli, "threads", 1)) or rates
             what = {"done": "done", "stopped": "stopped (checkpoint kept)",
                     "failed": f"FAILED ({run.failure})"}[state]
             if interrupt.signals or time_up:
