@@ -271,8 +271,7 @@ def test_interrupted_sweep_keeps_checkpoints_and_resumes_exactly(signum, tmp_pat
     assert eval_csv(seed1) == eval_csv(tmp_path / "a" / ENV / "matd3" / "seed1")
     # each session's piece of the run says how long it took and on what machine; DONE is their sum
     segments = (seed1 / "seconds").read_text().splitlines()
-    assert segments and all(line.split(" s on ", 1)[1] == f"{sweep.machine()}, 1 thread" for line in segments)
-    assert len(segments) == 2, segments
+    assert [line.split(" s on ", 1)[1] for line in segments] == [f"{sweep.machine()}, 1 thread"] * 2
     total = sum(float(line.split()[0]) for line in segments)
     assert abs(float((seed1 / "DONE").read_text().split()[0]) - total) <= 1
 
@@ -330,10 +329,11 @@ def test_threads_reach_the_training_and_are_not_part_of_a_runs_identity(tmp_path
     capsys.readouterr()
     assert sweep.main([path, *scratch]) == 0  # one thread now: the same run, finished, not trained again
     assert "1 finished, 0 running, 0 to run" in capsys.readouterr().out
-    run = sweep.plan(sweep.load_sweep(path), str(tmp_path / "out"), str(tmp_path / "s"))[0]
-    run.threads = 3
-    resume = run.resume_command("ckpt.pt")
-    assert resume[resume.index("--threads") + 1] == "3" and resume[resume.index("--resume") + 1] == "ckpt.pt"
+    longer = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1], TINY[:1] + ["450"] + TINY[2:])
+    assert sweep.main([longer, "--threads", "3", *scratch]) == 0  # extended: resumed from its checkpoint
+    started = [line for line in (seed1 / "stdout.log").read_text().splitlines() if line.startswith("# sweep:")]
+    assert "--resume" in started[1] and [line.split("--threads ")[1].split()[0] for line in started] == ["2", "3"]
+    assert sweep.segment_threads(str(seed1)) == [2, 3]
 
 
 def fake_published(folder, label, seconds, lines):
@@ -352,10 +352,14 @@ def test_speeds_come_from_runs_with_the_same_threads_first(tmp_path):
     fake_published(tmp_path / "stage1", "a", 100, ["100.0"])  # a line without threads: one thread
     fake_published(tmp_path / "stage1", "b", 100, None)  # no seconds file: one thread
     fake_published(tmp_path / "stage2", "a", 60, [two])
+    fake_published(tmp_path / "stage2", "b", 50, [two])
+    fake_published(tmp_path / "stage1", "c", 100, [one])
     fake_published(tmp_path / "stage2", "c", 160, [one, two])  # mixed: counts for no thread count of its own
+    fake_published(tmp_path / "stage1", "d", 100, [one])
+    fake_published(tmp_path / "stage2", "d", 150, [one])  # the same thread count: out's own run counts first
     out = str(tmp_path / "stage2")
-    assert sweep.known_rates(out, 1) == {(ENV, "a"): 3.0, (ENV, "b"): 3.0, (ENV, "c"): 300 / 160}
-    assert sweep.known_rates(out, 2) == {(ENV, "a"): 5.0, (ENV, "b"): 3.0, (ENV, "c"): 300 / 160}
+    assert sweep.known_rates(out, 1) == {(ENV, "a"): 3.0, (ENV, "b"): 3.0, (ENV, "c"): 3.0, (ENV, "d"): 2.0}
+    assert sweep.known_rates(out, 2) == {(ENV, "a"): 5.0, (ENV, "b"): 6.0, (ENV, "c"): 300 / 160, (ENV, "d"): 2.0}
     assert sweep.segment_threads(str(tmp_path / "stage2" / ENV / "c" / "seed1")) == [1, 2]
 
 

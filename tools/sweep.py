@@ -20,8 +20,9 @@ Where things live:
 - Once it has run to its `--total-timesteps`, its results are published to
   `<out>/<env_id>/<label>/seed<seed>/`: `flags.json` (its command), the script's `runs/<run_name>/`
   (eval.csv, TensorBoard events, the final model; no checkpoint), `stdout.log`, `mechanisms.csv`
-  (the aep/hsp/ddu scalars, read from TensorBoard), `seconds` (a line per session that trained it: its wall
-  seconds and the CPU) and last a `DONE` marker (the seconds in all, the steps).
+  (the aep/hsp/ddu scalars, read from TensorBoard), `seconds` (a line per training that finished or stopped
+  with its checkpoint: its wall seconds, the CPU and the torch threads) and last a `DONE` marker (the seconds
+  in all, the steps).
 
 A run is finished only when it has `DONE` and its eval.csv reaches the sweep's budget. A rerun of
 the same command skips finished runs, resumes unfinished ones from their latest checkpoint
@@ -34,7 +35,9 @@ whose flags differ from the sweep file are never overwritten: the sweep refuses 
 Ctrl-C or SIGTERM: every running training is asked to stop (it writes its checkpoint and exits
 with status 75, "stopped early"), the sweep waits for them and exits non-zero; rerun the command
 to go on. A second Ctrl-C aborts the trainings without a checkpoint (they resume from their last
-periodic one). Every run uses `--threads 1`.
+periodic one). Every run uses `--threads 1`, or T with `--threads T` (local backend): T threads make one
+training about 1.3x faster, and W workers then use W x T cores. A run's numbers may differ in the last bits
+between thread counts, as between CPUs.
 
 A machine lent for a while (a laptop until morning, a cloud or session time limit): `--stop-after MIN`
 starts only the runs that the measured speed (steps/s of the finished runs of the same env id and
@@ -298,10 +301,11 @@ def measured_rate(out_dirs, threads=None):
 
 
 def known_rates(out, threads=1):
-    """measured_rate of `out`, and for (env id, label) pairs without a finished run there, of its sibling folders
-    (a new stage-2 folder borrows stage 1's speed; a rate is per env step, so the budget does not matter). The
-    runs that trained with `threads` torch threads count first; a pair with none borrows its runs' speed with
-    another thread count."""
+    """The speeds predictions use, {(env id, label): steps/s}: of the finished runs that trained with `threads`
+    torch threads throughout, those of `out` over those of its sibling folders (a new stage-2 folder borrows
+    stage 1's speed; a rate is per env step, so the budget does not matter); a pair with no such run borrows
+    the speed of its runs with other or mixed thread counts (out's over its siblings'). The thread count
+    counts before the folder: two threads are about 1.3x faster than one."""
     rates = {}
     siblings = [d for d in sorted(glob.glob(os.path.join(os.path.dirname(out), "*")))
                 if os.path.isdir(d) and os.path.abspath(d) != os.path.abspath(out)]
@@ -541,23 +545,30 @@ def record_budget(work_dir, total, step):
     os.replace(path + ".tmp", path)
 
 
+def usable_cores():
+    """The cores this process may run on (a Slurm task's or a container's, not the whole host's)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
 def machine():
-    """The CPU this sweep trains on, as `seconds` records it: speeds differ by about 2x between the machines
-    this project has been lent, so a run's time means something only beside where it was measured."""
+    """The CPU this sweep trains on, as `seconds` records it (its name and the usable cores). Speeds differ by
+    about 2x between the machines this project has been lent, and two VMs whose CPUs have the same name were
+    among them, so this says where a time was measured, not how fast that machine is."""
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:
                 if line.startswith("model name"):
-                    return f"{line.split(':', 1)[1].strip()}, {os.cpu_count()} cores"
+                    return f"{line.split(':', 1)[1].strip()}, {usable_cores()} cores"
     except OSError:
         pass
-    return f"{platform.processor() or platform.machine() or 'an unknown CPU'}, {os.cpu_count()} cores"
+    return f"{platform.processor() or platform.machine() or 'an unknown CPU'}, {usable_cores()} cores"
 
 
 def record_segment(work_dir, seconds, threads):
-    """Append one session's piece of a run to its `seconds` file (published beside DONE): its wall seconds, the
-    machine and the training's torch threads; DONE's seconds are the sum of the lines (older files have the
-    seconds alone: those pieces trained with one thread)."""
+    """Append a training that finished or stopped with its checkpoint to its run's `seconds` file (published
+    beside DONE): its wall seconds, the machine and its torch threads. DONE's seconds are the sum of the lines
+    (older files have the seconds alone: those trainings had one thread). A training that failed or was killed
+    writes no line, though its steps to its last periodic checkpoint are kept: DONE then counts short."""
     with open(os.path.join(work_dir, "seconds"), "a") as f:
         f.write(f"{seconds:.1f} s on {machine()}, {plural(threads, 'thread')}\n")
 
@@ -580,7 +591,7 @@ def finish(run):
     seconds = time.time() - run.started
     if rc == 0 and last_step(run.work_dir) == run.total:
         record_segment(run.work_dir, seconds, run.threads)
-        with open(os.path.join(run.work_dir, "seconds")) as f:  # one line per segment: "<s> s on <machine>"
+        with open(os.path.join(run.work_dir, "seconds")) as f:  # "<s> s on <cpu>, <n> cores, <t> threads"
             total_seconds = sum(float(line.split()[0]) for line in f if line.strip())
         try:
             publish(run, total_seconds)
@@ -604,7 +615,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("sweep", nargs="?", help="the sweep file (JSON)")
     parser.add_argument("--workers", type=int, default=1,
-                        help="runs at a time, one process (one core) each (local backend)")
+                        help="runs at a time, one process (one core, T with --threads T) each (local backend)")
     parser.add_argument("--threads", type=int, default=1, metavar="T",
                         help="torch threads of each training (local backend; default 1): with T > 1 one run is "
                         "faster but --workers W runs use W x T cores")
@@ -652,9 +663,9 @@ def main(argv=None):
         sys.exit("error: --threads must be at least 1")
     if cli.threads != 1 and cli.backend == "slurm":
         sys.exit("error: --threads is for the local backend; a Slurm task's training uses one thread")
-    if cli.backend == "local" and cli.workers * cli.threads > (os.cpu_count() or 1):
+    if cli.backend == "local" and cli.workers * cli.threads > usable_cores():
         print(f"note: --workers {cli.workers} x --threads {cli.threads} is more torch threads than the "
-              f"{os.cpu_count()} cores here; the trainings will slow each other down", flush=True)
+              f"{usable_cores()} cores here; the trainings will slow each other down", flush=True)
     if cli.stop_after is not None and not cli.stop_after > 0:  # also NaN
         sys.exit("error: --stop-after must be a positive number of minutes")
     if cli.fill and cli.stop_after is None:
