@@ -573,15 +573,21 @@ def record_segment(work_dir, seconds, threads):
         f.write(f"{seconds:.1f} s on {machine()}, {plural(threads, 'thread')}\n")
 
 
-def segment_threads(run_dir):
-    """The torch threads of each piece of a published run, from its `seconds` file (1 where a line does not say,
-    and for a run without the file)."""
+def segments(run_dir):
+    """[(wall seconds, torch threads)] of each training of a run, from its `seconds` file (threads 1 where a line
+    does not say); [] for a run without the file."""
     try:
         with open(os.path.join(run_dir, "seconds")) as f:
-            lines = [line for line in f if line.strip()]
+            lines = [line.strip() for line in f if line.strip()]
     except OSError:
-        return [1]
-    return [int(m.group(1)) if (m := re.search(r", (\d+) threads?$", line.strip())) else 1 for line in lines] or [1]
+        return []
+    return [(float(line.split()[0]), int(m.group(1)) if (m := re.search(r", (\d+) threads?$", line)) else 1)
+            for line in lines]
+
+
+def segment_threads(run_dir):
+    """The torch threads of each training of a published run (1 for a run without a `seconds` file)."""
+    return [threads for _, threads in segments(run_dir)] or [1]
 
 
 def finish(run):
@@ -591,8 +597,7 @@ def finish(run):
     seconds = time.time() - run.started
     if rc == 0 and last_step(run.work_dir) == run.total:
         record_segment(run.work_dir, seconds, run.threads)
-        with open(os.path.join(run.work_dir, "seconds")) as f:  # "<s> s on <cpu>, <n> cores, <t> threads"
-            total_seconds = sum(float(line.split()[0]) for line in f if line.strip())
+        total_seconds = sum(s for s, _ in segments(run.work_dir))
         try:
             publish(run, total_seconds)
             state = "done"
