@@ -545,3 +545,38 @@ def test_no_improvement_table_without_a_baseline_beside_an_algorithm(tmp_path):
     text = report_text(tmp_path)
     assert "over the baselines (matd3, maddpg): none yet, no task has runs of an algorithm and of a baseline" in text
     assert "| task | algorithm | vs matd3" not in text
+
+
+def improvement_rows(text, scale, metric):
+    """{label: row cells} of the improvement table of `metric` on `scale`."""
+    section = text[text.index(f"## {scale}"):]
+    start = section.index(f"of the {metric} {scale} over the baselines")
+    block = section[start:].split("\n\n")[1].splitlines()
+    return {line.split(" | ")[1]: [c.strip() for c in line.strip("|").split("|")] for line in block[2:]}
+
+
+def test_best_smoothed_and_std_are_compared_with_the_baselines_by_hand(tmp_path):
+    """Tables 6-8 claim gains in best returns and in steadiness (std), not only in final returns: the report
+    compares each metric with the baselines, by the same formula and Welch interval as the final return."""
+    env = "simple_spread_v3"
+
+    def run(label, seed, level, d):  # 10 evaluations at `level`, the last two `level -+ d`: std d, best = mean
+        fake_run(tmp_path, env, label, seed, [level] * 8 + [level - d, level + d])
+
+    for seed, (level, d) in enumerate([(-20.0, 1.0), (-22.0, 2.0), (-27.0, 3.0)], 1):
+        run("matd3_hsp", seed, level, d)
+    for seed, (level, d) in enumerate([(-30.0, 3.0), (-40.0, 5.0)], 1):
+        run("matd3", seed, level, d)
+    text = report_text(tmp_path)
+    for metric, a, b in (("best smoothed", [-20.0, -22.0, -27.0], [-30.0, -40.0]),
+                         ("last-20% std", [1.0, 2.0, 3.0], [3.0, 5.0])):
+        point, rel_ci, _ = report.relative_improvement(a, b)
+        diff, diff_ci, _, dof = report.difference(a, b)
+        rows = improvement_rows(text, "team_return", metric)
+        assert rows["matd3_hsp"][2] == f"{point:+.1f}% [{rel_ci[0]:.1f}, {rel_ci[1]:.1f}]", metric
+        assert rows["matd3_hsp"][3] == f"{diff:+.2f} [{diff_ci[0]:.2f}, {diff_ci[1]:.2f}] (dof {dof:.1f})", metric
+    assert improvement_rows(text, "team_return", "last-20% std")["matd3_hsp"][2].startswith("-50.0% ")  # (2 - 4) / 4
+    assert "negative: a steadier run than the baseline's" in text
+    # on the paper's scale (spread: 2 * team_return - 75) the best smoothed compares like the paper's Tables 6 and 8
+    point, _, _ = report.relative_improvement([2 * x - 75 for x in (-20.0, -22.0, -27.0)], [-135.0, -155.0])
+    assert improvement_rows(text, "paper_return", "best smoothed")["matd3_hsp"][2].startswith(f"{point:+.1f}% ")

@@ -22,8 +22,9 @@ behind every interval is written under its table:
   percentile, 10,000 resamples). One seed: no std and no interval ("n/a"). Every table shows the
   per-seed values beside the mean, so that a reader can judge 3 numbers without an interval model.
 - Relative improvement over the baselines (--baselines, default MATD3 and MADDPG) keeps the paper's
-  formula on final performance,
-  100 * (mean A - mean B) / |mean B|. Its interval is the Welch t-interval of mean A - mean B
+  formula, 100 * (mean A - mean B) / |mean B|, on each of the three numbers: final performance
+  (Table 10's comparison), best smoothed (Tables 6, 8 and 9) and last-20% std (Table 7, where a
+  negative change is a steadier run). Its interval is the Welch t-interval of mean A - mean B
   (Welch-Satterthwaite degrees of freedom) divided by |mean B|. That ignores the uncertainty of
   mean B in the denominator: it is the exact interval of the difference, expressed in units of
   the baseline's mean. We chose it over a delta-method or Fieller interval for that plainness; the
@@ -477,9 +478,15 @@ def metric_table(table, name, scale):
     return lines
 
 
-def improvement_table(table, scale, baselines=BASELINES):
-    lines = [f"Improvement of the final {scale} over the baselines: relative, 100 * (mean A - mean B) / |mean B| "
-             "(the paper's formula), and the raw difference mean A - mean B:", ""]
+def improvement_table(table, scale, baselines=BASELINES, metric="final"):
+    """Each algorithm against each baseline on one metric (METRICS): the paper's relative formula and A - B.
+
+    The final return is Table 10's comparison; the best smoothed return is the one of Tables 6, 8 and 9
+    and the last-20% std the one of Table 7 (HSP's claim is a steadier run, not a higher return)."""
+    what = ("Change of" if metric == "last-20% std" else "Improvement of") + f" the {metric} {scale}"
+    sign = " (negative: a steadier run than the baseline's)" if metric == "last-20% std" else ""
+    lines = [f"{what} over the baselines: relative, 100 * (mean A - mean B) / |mean B| "
+             f"(the paper's formula), and the raw difference mean A - mean B{sign}:", ""]
     header = "| task | algorithm |" + "".join(f" vs {b}: relative [95% CI] | vs {b}: A - B [95% CI] |" for b in baselines)
     lines += [header, "|" + "---|" * (header.count("|") - 1)]
     methods = set()
@@ -487,7 +494,7 @@ def improvement_table(table, scale, baselines=BASELINES):
         cells = []
         for base in baselines:
             if (env, base) in table and base != label:
-                a, b = m["final"]["values"], table[(env, base)]["final"]["values"]
+                a, b = m[metric]["values"], table[(env, base)][metric]["values"]
                 point, rel_ci, method = relative_improvement(a, b)
                 diff, diff_ci, _, dof = difference(a, b)
                 methods.add(method)
@@ -499,7 +506,7 @@ def improvement_table(table, scale, baselines=BASELINES):
         if any(cells):
             lines.append(f"| {env} | {label} | " + " | ".join(cells) + " |")
     if not methods:  # no algorithm has a baseline with runs on its task yet: no table, one line that says so
-        return [f"Improvement of the final {scale} over the baselines ({', '.join(baselines)}): none yet, no task "
+        return [f"{what} over the baselines ({', '.join(baselines)}): none yet, no task "
                 "has runs of an algorithm and of a baseline.", ""]
     lines += ["", difference_note(methods), ""]
     return lines
@@ -1155,7 +1162,11 @@ def write_report(folders, out, baselines=BASELINES, runs=None):
         lines += [f"## {scale}", ""]
         for name in METRICS:
             lines += metric_table(table, name, scale)
-        lines += improvement_table(table, scale, baselines)
+        if any((env, base) in table and base != label for env, label in table for base in baselines):
+            for name in METRICS:  # final (Table 10), best smoothed (Tables 6, 8, 9), last-20% std (Table 7)
+                lines += improvement_table(table, scale, baselines, name)
+        else:
+            lines += improvement_table(table, scale, baselines)  # one line: no algorithm has a baseline beside it yet
         counts = curve_figure(runs, scale, os.path.join(out, f"curves_{scale}.png"))
         if counts:
             lines += [f"![learning curves, {scale}](curves_{scale}.png)", "", curve_note(counts), ""]
