@@ -560,23 +560,30 @@ def test_best_smoothed_and_std_are_compared_with_the_baselines_by_hand(tmp_path)
     compares each metric with the baselines, by the same formula and Welch interval as the final return."""
     env = "simple_spread_v3"
 
-    def run(label, seed, level, d):  # 10 evaluations at `level`, the last two `level -+ d`: std d, best = mean
-        fake_run(tmp_path, env, label, seed, [level] * 8 + [level - d, level + d])
+    def run(label, seed, level, d):  # 20 evaluations: a plateau at level + 4 mid-run, then the last 20% (4) at
+        # level, level, level - d, level + d. So best smoothed = level + 4, final = level, last-20% std = d / sqrt(2)
+        fake_run(tmp_path, env, label, seed, [level - 30] * 6 + [level + 4] * 10 + [level, level, level - d, level + d])
 
     for seed, (level, d) in enumerate([(-20.0, 1.0), (-22.0, 2.0), (-27.0, 3.0)], 1):
         run("matd3_hsp", seed, level, d)
-    for seed, (level, d) in enumerate([(-30.0, 3.0), (-40.0, 5.0)], 1):
+    for seed, (level, d) in enumerate([(-30.0, 2.0), (-40.0, 4.0)], 1):
         run("matd3", seed, level, d)
     text = report_text(tmp_path)
-    for metric, a, b in (("best smoothed", [-20.0, -22.0, -27.0], [-30.0, -40.0]),
-                         ("last-20% std", [1.0, 2.0, 3.0], [3.0, 5.0])):
-        point, rel_ci, _ = report.relative_improvement(a, b)
-        diff, diff_ci, _, dof = report.difference(a, b)
-        rows = improvement_rows(text, "team_return", metric)
-        assert rows["matd3_hsp"][2] == f"{point:+.1f}% [{rel_ci[0]:.1f}, {rel_ci[1]:.1f}]", metric
-        assert rows["matd3_hsp"][3] == f"{diff:+.2f} [{diff_ci[0]:.2f}, {diff_ci[1]:.2f}] (dof {dof:.1f})", metric
-    assert improvement_rows(text, "team_return", "last-20% std")["matd3_hsp"][2].startswith("-50.0% ")  # (2 - 4) / 4
+    from scipy import stats
+
+    r2 = math.sqrt(2)
+    for metric, a, b, point in (("final", [-20, -22, -27], [-30, -40], "+34.3%"),  # (-23 + 35) / 35
+                                ("best smoothed", [-16, -18, -23], [-26, -36], "+38.7%"),  # (-19 + 31) / 31
+                                ("last-20% std", [1 / r2, 2 / r2, 3 / r2], [2 / r2, 4 / r2], "-33.3%")):  # (2 - 3) / 3
+        a, b = np.array(a, float), np.array(b, float)
+        va, vb = a.var(ddof=1) / 3, b.var(ddof=1) / 2  # Welch by hand
+        dof = (va + vb) ** 2 / (va**2 / 2 + vb**2 / 1)
+        diff, half = a.mean() - b.mean(), stats.t.ppf(0.975, dof) * math.sqrt(va + vb)
+        scale = 100 / abs(b.mean())
+        row = improvement_rows(text, "team_return", metric)["matd3_hsp"]
+        assert row[2] == f"{point} [{(diff - half) * scale:.1f}, {(diff + half) * scale:.1f}]", metric
+        assert row[3] == f"{diff:+.2f} [{diff - half:.2f}, {diff + half:.2f}] (dof {dof:.1f})", metric
     assert "negative: a steadier run than the baseline's" in text
-    # on the paper's scale (spread: 2 * team_return - 75) the best smoothed compares like the paper's Tables 6 and 8
-    point, _, _ = report.relative_improvement([2 * x - 75 for x in (-20.0, -22.0, -27.0)], [-135.0, -155.0])
-    assert improvement_rows(text, "paper_return", "best smoothed")["matd3_hsp"][2].startswith(f"{point:+.1f}% ")
+    # on the paper's scale (spread: 2 * team_return - 75) the best smoothed compares as the paper's Tables 6 and 8 do:
+    # A -107, -111, -121 (mean -113) against B -127, -147 (mean -137): +17.5%
+    assert improvement_rows(text, "paper_return", "best smoothed")["matd3_hsp"][2].startswith("+17.5% ")

@@ -482,7 +482,8 @@ def improvement_table(table, scale, baselines=BASELINES, metric="final"):
     """Each algorithm against each baseline on one metric (METRICS): the paper's relative formula and A - B.
 
     The final return is Table 10's comparison; the best smoothed return is the one of Tables 6, 8 and 9
-    and the last-20% std the one of Table 7 (HSP's claim is a steadier run, not a higher return)."""
+    and the last-20% std the one of Table 7 (HSP's claim is a steadier run, not a higher return). [] where no
+    algorithm has a baseline's runs on its task."""
     what = ("Change of" if metric == "last-20% std" else "Improvement of") + f" the {metric} {scale}"
     sign = " (negative: a steadier run than the baseline's)" if metric == "last-20% std" else ""
     lines = [f"{what} over the baselines: relative, 100 * (mean A - mean B) / |mean B| "
@@ -505,9 +506,8 @@ def improvement_table(table, scale, baselines=BASELINES, metric="final"):
                 cells += ["", ""]
         if any(cells):
             lines.append(f"| {env} | {label} | " + " | ".join(cells) + " |")
-    if not methods:  # no algorithm has a baseline with runs on its task yet: no table, one line that says so
-        return [f"{what} over the baselines ({', '.join(baselines)}): none yet, no task "
-                "has runs of an algorithm and of a baseline.", ""]
+    if not methods:  # no algorithm has a baseline with runs on its task yet: no table (write_report says so)
+        return []
     lines += ["", difference_note(methods), ""]
     return lines
 
@@ -1162,11 +1162,10 @@ def write_report(folders, out, baselines=BASELINES, runs=None):
         lines += [f"## {scale}", ""]
         for name in METRICS:
             lines += metric_table(table, name, scale)
-        if any((env, base) in table and base != label for env, label in table for base in baselines):
-            for name in METRICS:  # final (Table 10), best smoothed (Tables 6, 8, 9), last-20% std (Table 7)
-                lines += improvement_table(table, scale, baselines, name)
-        else:
-            lines += improvement_table(table, scale, baselines)  # one line: no algorithm has a baseline beside it yet
+        # final (Table 10), best smoothed (Tables 6, 8, 9), last-20% std (Table 7); or one line saying there is none
+        comparisons = [line for name in METRICS for line in improvement_table(table, scale, baselines, name)]
+        lines += comparisons or [f"Improvement over the baselines ({', '.join(baselines)}): none yet, no task has "
+                                 "runs of an algorithm and of a baseline.", ""]
         counts = curve_figure(runs, scale, os.path.join(out, f"curves_{scale}.png"))
         if counts:
             lines += [f"![learning curves, {scale}](curves_{scale}.png)", "", curve_note(counts), ""]
