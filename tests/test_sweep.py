@@ -626,9 +626,9 @@ def test_live_rate_leaves_out_the_start_up(tmp_path, monkeypatch):
     run = sweep.plan(sweep.load_sweep(path), str(tmp_path / "out"), str(tmp_path / "s"))[0]
     run.start_step, steps, marks = 300, [300], {}
     monkeypatch.setattr(sweep, "progress", lambda r: steps[0])
-    assert sweep.live_rate(run, 100.0, marks) is None and marks == {run.name: (None, 300)}  # still starting
+    assert sweep.live_rate(run, 100.0, marks) is None and marks[run.name][:2] == (None, 300)  # still starting
     steps[0] = 450
-    assert sweep.live_rate(run, 160.0, marks) is None and marks == {run.name: (160.0, 450)}
+    assert sweep.live_rate(run, 160.0, marks) is None and marks[run.name][:2] == (160.0, 450)
     steps[0] = 600
     assert sweep.live_rate(run, 160.0 + sweep.LIVE_MIN_SECONDS - 1, marks) is None  # not measured long enough
     assert sweep.live_rate(run, 160.0 + 300, marks) == 0.5  # 150 steps in 300 s, the 60 s of start-up left out
@@ -643,11 +643,32 @@ def test_live_rate_waits_out_the_stale_rows_of_a_resumed_run(tmp_path, monkeypat
     monkeypatch.setattr(sweep, "progress", lambda r: steps[0])
     assert sweep.live_rate(run, 0.0, marks) is None  # the stale rows: no mark at step 750
     steps[0] = 300  # eval.csv cut back to the checkpoint
-    assert sweep.live_rate(run, 30.0, marks) is None and marks[run.name] == (None, 300)
+    assert sweep.live_rate(run, 30.0, marks) is None and marks[run.name][:2] == (None, 300)
     steps[0] = 450
-    assert sweep.live_rate(run, 60.0, marks) is None and marks[run.name] == (60.0, 450)
+    assert sweep.live_rate(run, 60.0, marks) is None and marks[run.name][:2] == (60.0, 450)
     steps[0] = 600
     assert sweep.live_rate(run, 60.0 + 300, marks) == 0.5
+
+
+def test_live_rate_of_a_run_started_again_leaves_out_its_pause(tmp_path, monkeypatch):
+    """A run stopped early for another (--fill) and started again in the same sweep is a new training: its speed
+    counts from its new first evaluation, not from its first training's, which would count the pause between them
+    (here: 150 steps in 900 s, 0.17 steps/s, where it trains at 0.5; on a real sweep a 0.07x speed factor)."""
+    path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1], LONG)
+    run = sweep.plan(sweep.load_sweep(path), str(tmp_path / "out"), str(tmp_path / "s"))[0]
+    run.proc, run.start_step, steps, marks = object(), 300, [300], {}
+    monkeypatch.setattr(sweep, "progress", lambda r: steps[0])
+    assert sweep.live_rate(run, 0.0, marks) is None
+    steps[0] = 450
+    assert sweep.live_rate(run, 60.0, marks) is None
+    steps[0] = 600
+    assert sweep.live_rate(run, 360.0, marks) == 0.5  # stopped here with its checkpoint at step 600
+    run.proc, run.start_step = object(), 600  # started again 600 s later, from that checkpoint
+    assert sweep.live_rate(run, 960.0, marks) is None  # not 150 steps / 900 s
+    steps[0] = 750
+    assert sweep.live_rate(run, 1000.0, marks) is None
+    steps[0] = 900
+    assert sweep.live_rate(run, 1300.0, marks) == 0.5
 
 
 def test_dry_run_plans_the_starts_as_the_sweep_picks(tmp_path):

@@ -369,16 +369,20 @@ LIVE_CHECK_SECONDS = 10  # and is looked at this often
 
 def live_rate(run, t, marks):
     """Steps/s of a running training here, from its first new evaluation (so without its start-up) to its latest; None
-    until that spans LIVE_MIN_SECONDS. marks: run name -> the step first seen (None, step), then (time, step) of the
-    first evaluation after it. The step first seen may be stale: a run resumed from a checkpoint older than its last
-    evaluations keeps those rows until it has loaded the checkpoint and rewritten its eval.csv."""
+    until that spans LIVE_MIN_SECONDS. marks: run name -> the step first seen (None, step, training), then (time,
+    step, training) of the first evaluation after it; a run started again in the same sweep (--fill: it gave its
+    worker away, then got one) is measured afresh, so the pause between its trainings does not count. The step first
+    seen may be stale: a run resumed from a checkpoint older than its last evaluations keeps those rows until it has
+    loaded the checkpoint and rewritten its eval.csv."""
     step = progress(run)
-    mark = marks.setdefault(run.name, (None, step))
+    mark = marks.get(run.name)
+    if mark is None or mark[2] is not run.proc:  # its first look at this training
+        mark = marks[run.name] = (None, step, run.proc)
     if mark[0] is None or step < mark[1]:  # not evaluated since it was first seen, or its eval.csv was cut back
         if step != mark[1]:
-            marks[run.name] = (None, step) if step < mark[1] else (t, step)
+            marks[run.name] = (None, step, run.proc) if step < mark[1] else (t, step, run.proc)
         return None
-    t0, step0 = mark
+    t0, step0, _ = mark
     return (step - step0) / (t - t0) if t - t0 >= LIVE_MIN_SECONDS and step > step0 else None
 
 
