@@ -693,6 +693,8 @@ def test_fill_picks_the_furthest_begun_run_else_the_longest_of_the_lowest_seed(t
     assert sweep.fill_pick(queue, rates) is queue[6]
     with held_by_another_sweep(queue[6]), held_by_another_sweep(queue[7]), held_by_another_sweep(queue[2]):
         assert sweep.fill_pick(queue, rates).name == os.path.join("long", "b", "seed1")  # none another sweep holds
+    queue[6].finished = lambda: True  # the most done, but another sweep finished it since this one planned
+    assert sweep.fill_pick(queue, rates) is queue[7]
     assert sweep.fill_pick([], rates) is None
 
 

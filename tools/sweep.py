@@ -410,8 +410,8 @@ FILL_MIN_SECONDS = 300  # --fill: no run is started to fill a worker with less t
 def fill_pick(queue, rates):
     """--fill's choice for a worker no queued run fits: the run with the most steps done (a checkpoint of an earlier
     sweep: its work goes on), else the longest of the lowest seed (as pick: the long runs need the sessions most);
-    None where the queue holds nothing another sweep is not training."""
-    queue = [r for r in queue if not held_elsewhere(r)]
+    None where the queue holds nothing another sweep is not training or has not finished since this one planned."""
+    queue = [r for r in queue if not held_elsewhere(r) and not r.finished()]
     if not queue:
         return None
     begun = [r for r in queue if r.start_step]
