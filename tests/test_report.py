@@ -587,3 +587,22 @@ def test_best_smoothed_and_std_are_compared_with_the_baselines_by_hand(tmp_path)
     # on the paper's scale (spread: 2 * team_return - 75) the best smoothed compares as the paper's Tables 6 and 8 do:
     # A -107, -111, -121 (mean -113) against B -127, -147 (mean -137): +17.5%
     assert improvement_rows(text, "paper_return", "best smoothed")["matd3_hsp"][2].startswith("+17.5% ")
+
+
+def test_table10_form_puts_the_std_over_time_beside_the_paper(tmp_path):
+    """Table 10 gives mean +- std over each run's last 1e5 steps: the report's row of that form pairs the final
+    return with the std of the same evaluations (over time), each averaged over seeds, not the std over seeds."""
+    env = "simple_spread_v3"
+    # 20 evaluations, the last 20% (4) at level, level, level - d, level + d: final = level and last-20% std =
+    # d / sqrt(2) on team_return; on the paper's scale (2 * team_return - 75): 2 * level - 75 and d * sqrt(2)
+    for seed, (level, d) in enumerate([(-20.0, 1.0), (-22.0, 2.0), (-27.0, 3.0)], 1):
+        fake_run(tmp_path, env, "matd3", seed, [level - 30] * 16 + [level, level, level - d, level + d])
+    text = report_text(tmp_path)
+    paper = text[text.index("## paper_return"):]
+    part = paper[paper.index("| task | algorithm | seeds | final +- last-20% std"):]
+    lines = part[: part.index("\n\n")].splitlines()
+    assert lines[0].endswith("| per seed: final +- last-20% std | paper, mean +- std (Table 10) |")
+    # finals -115, -119, -129 (mean -121); stds sqrt(2) * (1, 2, 3) (mean 2 sqrt(2) = 2.83); over seeds it would be 7.21
+    assert lines[2] == ("| simple_spread_v3 | matd3 | 3 | -121.00 +- 2.83 | s1 -115.00 +- 1.41, s2 -119.00 +- 2.83, "
+                        "s3 -129.00 +- 4.24 | -73.76 +- 2.97 (T10) |")
+    assert "final +- last-20% std" not in text[: text.index("## paper_return")]  # the paper's scale only

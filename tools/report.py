@@ -6,7 +6,8 @@
 Reads every finished run (`DONE`) under the folders: `<env_id>/<label>/seed<k>/runs/*/eval.csv`
 (and `mechanisms.csv` for the AEP noise). Per run, three numbers:
 
-- final: mean of the evaluations in the last 20% of the run (the paper's Table 10 form);
+- final: mean of the evaluations in the last 20% of the run (the mean of the paper's Table 10 form,
+  whose +- the report pairs with it in a table of that form: the last-20% std, over time);
 - best smoothed: the maximum, over the run, of the mean of 10 consecutive evaluations (our reading
   of Table 9's "average maximum cumulative reward after convergence"; fewer evaluations: all);
 - last-20% std: the standard deviation of the evaluations in the last 20% (Table 7's form).
@@ -473,8 +474,8 @@ def metric_table(table, name, scale):
                   "paper only at 5e5 steps, and only approximately: Tables 6-8 average over or after 'the last "
                   "10,000 episodes' (half of a 5e5-step run at 25 steps per episode), our columns over the last 20% "
                   "(final, std) or the best 10 evaluations (best smoothed). Table 10's +- is a spread over its last "
-                  "1e5 steps (over time, as we read it), ours over seeds: the last-20% std table is the one to "
-                  "hold beside it; docs/reading.md section 13.", ""]
+                  "1e5 steps (over time, as we read it), ours over seeds: the table of Table 10's form pairs the "
+                  "final return with the last-20% std instead; docs/reading.md section 13.", ""]
     return lines
 
 
@@ -1144,6 +1145,26 @@ def hsp_report(runs, out):
     return hsp_section(hsp, figures)
 
 
+def table10_form(table):
+    """Table 10's form (mean +- std over the last 1e5 steps of a run): per run the final return and the std of the
+    same last-20% evaluations, which at 5e5 steps are Table 10's last 1e5 steps, each averaged over seeds. Its +-
+    is over time, as we read Table 10's (docs/reading.md section 13); the intervals over seeds of both numbers
+    are in the final and last-20% std tables."""
+    header = ("| task | algorithm | seeds | final +- last-20% std: means over seeds | per seed: final +- last-20% std | "
+              f"{PAPER_HEADER['final']} |")
+    lines = [header, "|---|---|---|---|---|---|"]
+    for (env, label), m in sorted(table.items()):
+        final, std = m["final"], m["last-20% std"]
+        per_seed = ", ".join(f"s{seed_number(s)} {f:.2f} +- {d:.2f}"
+                             for s, f, d in zip(final["seeds"], final["values"], std["values"]))
+        lines.append(f"| {env} | {label} | {len(final['values'])} | {fmt(final['mean'])} +- {fmt(std['mean'])} | "
+                     f"{per_seed} | {paper_cell('final', env, label) or 'n/a'} |")
+    lines += ["", "Table 10's form: the +- is the std of a run's evaluations over its last 20% (over time), averaged "
+              "over seeds, as we read Table 10's +- over its last 1e5 steps; not a spread over seeds. The intervals "
+              "over seeds of both numbers are in the final and last-20% std tables above.", ""]
+    return lines
+
+
 def write_report(folders, out, baselines=BASELINES, runs=None):
     runs = load_runs(folders) if runs is None else runs
     if not runs:
@@ -1162,6 +1183,8 @@ def write_report(folders, out, baselines=BASELINES, runs=None):
         lines += [f"## {scale}", ""]
         for name in METRICS:
             lines += metric_table(table, name, scale)
+        if scale == "paper_return":
+            lines += table10_form(table)
         # final (Table 10), best smoothed (Tables 6, 8, 9), last-20% std (Table 7); or one line saying there is none
         comparisons = [line for name in METRICS for line in improvement_table(table, scale, baselines, name)]
         lines += comparisons or [f"Improvement over the baselines ({', '.join(baselines)}): none yet, no task has "
