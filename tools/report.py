@@ -6,8 +6,8 @@
 Reads every finished run (`DONE`) under the folders: `<env_id>/<label>/seed<k>/runs/*/eval.csv`
 (and `mechanisms.csv` for the AEP noise). Per run, three numbers:
 
-- final: mean of the evaluations in the last 20% of the run (the mean of the paper's Table 10 form,
-  whose +- the report pairs with it in a table of that form: the last-20% std, over time);
+- final: mean of the evaluations in the last 20% of the run (the mean of the paper's Table 10 form;
+  a table of that form pairs it with the last-20% std, over time, one reading of Table 10's +-);
 - best smoothed: the maximum, over the run, of the mean of 10 consecutive evaluations (our reading
   of Table 9's "average maximum cumulative reward after convergence"; fewer evaluations: all);
 - last-20% std: the standard deviation of the evaluations in the last 20% (Table 7's form).
@@ -473,9 +473,10 @@ def metric_table(table, name, scale):
                   "signs of Tables 6 and 10 restored; T6/T7/T8/T9/T10 name the table. A row is comparable to the "
                   "paper only at 5e5 steps, and only approximately: Tables 6-8 average over or after 'the last "
                   "10,000 episodes' (half of a 5e5-step run at 25 steps per episode), our columns over the last 20% "
-                  "(final, std) or the best 10 evaluations (best smoothed). Table 10's +- is a spread over its last "
-                  "1e5 steps (over time, as we read it), ours over seeds: the table of Table 10's form pairs the "
-                  "final return with the last-20% std instead; docs/reading.md section 13.", ""]
+                  "(final, std) or the best 10 evaluations (best smoothed). Table 10's +- is 'over the last 1e5 "
+                  "steps', over time or over seeds: its sizes, 3-7x below Table 7's stds over time, fit a spread "
+                  "over seeds better. The +- here is over seeds; the table of Table 10's form pairs the final "
+                  "return with the last-20% std over time; docs/reading.md section 13.", ""]
     return lines
 
 
@@ -1148,8 +1149,9 @@ def hsp_report(runs, out):
 def table10_form(table):
     """Table 10's form (mean +- std over the last 1e5 steps of a run): per run the final return and the std of the
     same last-20% evaluations, which at 5e5 steps are Table 10's last 1e5 steps, each averaged over seeds. Its +-
-    is over time, as we read Table 10's (docs/reading.md section 13); the intervals over seeds of both numbers
-    are in the final and last-20% std tables."""
+    is over time, one of two readings of Table 10's (the other, over seeds, is the final table's +-;
+    docs/reading.md section 13); the intervals over seeds of both numbers are in the final and last-20% std
+    tables."""
     header = ("| task | algorithm | seeds | final +- last-20% std: means over seeds | per seed: final +- last-20% std | "
               f"{PAPER_HEADER['final']} |")
     lines = [header, "|---|---|---|---|---|---|"]
@@ -1159,9 +1161,10 @@ def table10_form(table):
                              for s, f, d in zip(final["seeds"], final["values"], std["values"]))
         lines.append(f"| {env} | {label} | {len(final['values'])} | {fmt(final['mean'])} +- {fmt(std['mean'])} | "
                      f"{per_seed} | {paper_cell('final', env, label) or 'n/a'} |")
-    lines += ["", "Table 10's form: the +- is the std of a run's evaluations over its last 20% (over time), averaged "
-              "over seeds, as we read Table 10's +- over its last 1e5 steps; not a spread over seeds. The intervals "
-              "over seeds of both numbers are in the final and last-20% std tables above.", ""]
+    lines += ["", "Table 10's form, its +- read as a spread over time: the std of a run's evaluations over its last "
+              "20%, averaged over seeds. Table 10's +- values are 3-7x below the paper's own stds over time (Table "
+              "7), so they may be a spread over seeds instead: the final table's +-; docs/reading.md section 13. "
+              "The intervals over seeds of both numbers are in the final and last-20% std tables above.", ""]
     return lines
 
 
