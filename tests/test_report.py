@@ -590,8 +590,9 @@ def test_best_smoothed_and_std_are_compared_with_the_baselines_by_hand(tmp_path)
 
 
 def test_table10_form_puts_the_std_over_time_beside_the_paper(tmp_path):
-    """Table 10 gives mean +- std over each run's last 1e5 steps: the report's row of that form pairs the final
-    return with the std of the same evaluations (over time), each averaged over seeds, not the std over seeds."""
+    """Under the over-time reading of Table 10's +- (one of two, docs/reading.md section 13), the report's row of
+    Table 10's form pairs the final return with the std of the same evaluations (over time), each averaged over
+    seeds, not the std over seeds."""
     env = "simple_spread_v3"
     # 20 evaluations, the last 20% (4) at level, level, level - d, level + d: final = level and last-20% std =
     # d / sqrt(2) on team_return; on the paper's scale (2 * team_return - 75): 2 * level - 75 and d * sqrt(2)

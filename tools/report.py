@@ -474,9 +474,10 @@ def metric_table(table, name, scale):
                   "paper only at 5e5 steps, and only approximately: Tables 6-8 average over or after 'the last "
                   "10,000 episodes' (half of a 5e5-step run at 25 steps per episode), our columns over the last 20% "
                   "(final, std) or the best 10 evaluations (best smoothed). Table 10's +- is 'over the last 1e5 "
-                  "steps', over time or over seeds: its sizes, 3-7x below Table 7's stds over time, fit a spread "
-                  "over seeds better. The +- here is over seeds; the table of Table 10's form pairs the final "
-                  "return with the last-20% std over time; docs/reading.md section 13.", ""]
+                  "steps': over time or over seeds, the paper does not say, and its sizes (on speaker-listener "
+                  "3-7x below Table 7's stds) argue against a spread over time of single runs. The +- here is over "
+                  "seeds; the table of Table 10's form pairs the final return with the last-20% std over time; "
+                  "docs/reading.md section 13.", ""]
     return lines
 
 
@@ -1147,7 +1148,7 @@ def hsp_report(runs, out):
 
 
 def table10_form(table):
-    """Table 10's form (mean +- std over the last 1e5 steps of a run): per run the final return and the std of the
+    """Table 10's form (mean +- std over the last 1e5 steps, its +- read over time): per run the final return and the std of the
     same last-20% evaluations, which at 5e5 steps are Table 10's last 1e5 steps, each averaged over seeds. Its +-
     is over time, one of two readings of Table 10's (the other, over seeds, is the final table's +-;
     docs/reading.md section 13); the intervals over seeds of both numbers are in the final and last-20% std
@@ -1162,8 +1163,9 @@ def table10_form(table):
         lines.append(f"| {env} | {label} | {len(final['values'])} | {fmt(final['mean'])} +- {fmt(std['mean'])} | "
                      f"{per_seed} | {paper_cell('final', env, label) or 'n/a'} |")
     lines += ["", "Table 10's form, its +- read as a spread over time: the std of a run's evaluations over its last "
-              "20%, averaged over seeds. Table 10's +- values are 3-7x below the paper's own stds over time (Table "
-              "7), so they may be a spread over seeds instead: the final table's +-; docs/reading.md section 13. "
+              "20% (at 5e5 steps Table 10's last 1e5; in a 1e5-step run its last 2e4), averaged over seeds. "
+              "Table 10's +- values are 3-7x below the paper's own stds over time on speaker-listener (Table 7), "
+              "so they may be a spread over seeds instead: the final table's +-; docs/reading.md section 13. "
               "The intervals over seeds of both numbers are in the final and last-20% std tables above.", ""]
     return lines
 
