@@ -1148,11 +1148,9 @@ def hsp_report(runs, out):
 
 
 def table10_form(table):
-    """Table 10's form (mean +- std over the last 1e5 steps, its +- read over time): per run the final return and the std of the
-    same last-20% evaluations, which at 5e5 steps are Table 10's last 1e5 steps, each averaged over seeds. Its +-
-    is over time, one of two readings of Table 10's (the other, over seeds, is the final table's +-;
-    docs/reading.md section 13); the intervals over seeds of both numbers are in the final and last-20% std
-    tables."""
+    """Table 10's form (mean +- std over the last 1e5 steps), its +- read as a spread over time: per run the final
+    return and the std of the same last-20% evaluations (at 5e5 steps Table 10's last 1e5), each averaged over
+    seeds. The other reading, over seeds, is the final table's +- (docs/reading.md section 13)."""
     header = ("| task | algorithm | seeds | final +- last-20% std: means over seeds | per seed: final +- last-20% std | "
               f"{PAPER_HEADER['final']} |")
     lines = [header, "|---|---|---|---|---|---|"]
