@@ -276,6 +276,36 @@ def test_interrupted_sweep_keeps_checkpoints_and_resumes_exactly(signum, tmp_pat
     assert abs(float((seed1 / "DONE").read_text().split()[0]) - total) <= 1
 
 
+def test_a_killed_training_counts_in_done_up_to_its_last_checkpoint(tmp_path):
+    """kill -9 of the sweep and its training: the rerun resumes from the last periodic checkpoint, and the seconds
+    that produced the steps up to it are in `seconds` and DONE (before, that training wrote no line)."""
+    path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1], LONG)
+    run = sweep.plan(sweep.load_sweep(path), str(tmp_path / "out"), str(tmp_path / "s"))[0]
+    proc = sweep.start(run, 300)
+    deadline = time.time() + 120
+    while time.time() < deadline and "step=450" not in open(os.path.join(run.work_dir, "stdout.log")).read():
+        time.sleep(0.1)
+    proc.kill()  # no checkpoint on SIGKILL, and finish() never runs: as if the machine had gone
+    proc.wait()
+    killed_at = time.time()
+    run.log.close()
+    run.lock.close()
+    ckpt, step = run.checkpoint()
+    assert step == 300
+    kept_until = os.path.getmtime(ckpt)  # the resumed training writes its checkpoints to the same path
+    assert sweep.main([path, "--scratch", str(tmp_path / "s"), "--checkpoint-every", "300"]) == 0
+    seed1 = tmp_path / "out" / ENV / "matd3" / "seed1"
+    lines = (seed1 / "seconds").read_text().splitlines()
+    assert len(lines) == 2 and lines[0].endswith(f" s to its last checkpoint (failed or killed) on {sweep.machine()}, "
+                                                 "1 thread"), lines
+    killed = float(lines[0].split()[0])
+    assert 0 < killed < killed_at - run.started and abs(killed - (kept_until - run.started)) < 0.1
+    assert sweep.segment_threads(str(seed1)) == [1, 1]
+    total = sum(float(line.split()[0]) for line in lines)
+    assert abs(float((seed1 / "DONE").read_text().split()[0]) - total) <= 1
+    assert not (seed1 / sweep.TRAINING_MARKER).exists()
+
+
 def test_raised_budget_extends_finished_runs(tmp_path, capsys):
     scratch = ["--scratch", str(tmp_path / "s")]
     path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1], TINY)  # 300 steps

@@ -20,9 +20,9 @@ Where things live:
 - Once it has run to its `--total-timesteps`, its results are published to
   `<out>/<env_id>/<label>/seed<seed>/`: `flags.json` (its command), the script's `runs/<run_name>/`
   (eval.csv, TensorBoard events, the final model; no checkpoint), `stdout.log`, `mechanisms.csv`
-  (the aep/hsp/ddu scalars, read from TensorBoard), `seconds` (a line per training that finished or stopped
-  with its checkpoint: its wall seconds, the CPU and the torch threads) and last a `DONE` marker (the seconds
-  in all, the steps).
+  (the aep/hsp/ddu scalars, read from TensorBoard), `seconds` (a line per training: its wall seconds, the CPU
+  and the torch threads; one that failed or was killed counts up to its last checkpoint) and last a `DONE`
+  marker (the seconds in all, the steps).
 
 A run is finished only when it has `DONE` and its eval.csv reaches the sweep's budget. A rerun of
 the same command skips finished runs, resumes unfinished ones from their latest checkpoint
@@ -508,6 +508,7 @@ def start(run, checkpoint_every):
         run.skipped = "finished by another sweep meanwhile"
         return None
     ckpt, step = run.checkpoint()
+    count_lost_training(run.work_dir, ckpt)
     if ckpt:
         cmd = run.resume_command(ckpt)
         record_budget(run.work_dir, run.total, step)
@@ -520,6 +521,7 @@ def start(run, checkpoint_every):
         with open(os.path.join(run.work_dir, "flags.json"), "w") as f:
             json.dump({"command": [run.script] + cmd[2:]}, f, indent=1)
     run.lock, run.start_step, run.started = lock, step, time.time()
+    mark_training(run.work_dir, run.started, run.threads)
     run.log = open(os.path.join(run.work_dir, "stdout.log"), "a")
     run.log.write(f"# sweep: {' '.join(cmd)}\n")
     run.log.flush()
@@ -568,13 +570,49 @@ def machine():
     return f"{platform.processor() or platform.machine() or 'an unknown CPU'}, {usable_cores()} cores"
 
 
-def record_segment(work_dir, seconds, threads):
-    """Append a training that finished or stopped with its checkpoint to its run's `seconds` file (published
-    beside DONE): its wall seconds, the machine and its torch threads. DONE's seconds are the sum of the lines
+def record_segment(work_dir, seconds, threads, where=None, how=""):
+    """Append a training that finished or stopped with its checkpoint (or, `how`, one that did not) to its run's
+    `seconds` file (published beside DONE): its wall seconds, the machine and its torch threads. DONE's seconds are the sum of the lines
     (older files have the seconds alone: those trainings had one thread). A training that failed or was killed
-    writes no line, though its steps to its last periodic checkpoint are kept: DONE then counts short."""
+    is counted when the run next starts, up to its last periodic checkpoint (see count_lost_training)."""
     with open(os.path.join(work_dir, "seconds"), "a") as f:
-        f.write(f"{seconds:.1f} s on {machine()}, {plural(threads, 'thread')}\n")
+        f.write(f"{seconds:.1f} s{how} on {where or machine()}, {plural(threads, 'thread')}\n")
+
+
+TRAINING_MARKER = "training.json"  # in a run's scratch folder while a training of it runs
+
+
+def mark_training(work_dir, started, threads):
+    """Note that a training starts: when, where, with how many threads. finish() removes the note once it has
+    counted the training; a note that is still there at the run's next start is a training that failed or was
+    killed (the sweep too: kill -9, a lost machine)."""
+    with open(os.path.join(work_dir, TRAINING_MARKER), "w") as f:
+        json.dump({"started": started, "machine": machine(), "threads": threads}, f)
+
+
+def count_lost_training(work_dir, ckpt):
+    """A training that ended without finish() counting it (it failed, or it and the sweep were killed) kept its
+    steps up to its last periodic checkpoint, which the run now resumes from: count its seconds up to that
+    checkpoint, so that DONE's seconds and the speeds measured from them are not short. Its time after the
+    checkpoint trained steps that are lost and trained again, so it is not counted."""
+    path = os.path.join(work_dir, TRAINING_MARKER)
+    try:
+        with open(path) as f:
+            note = json.load(f)
+        seconds = os.path.getmtime(ckpt) - float(note["started"]) if ckpt else 0.0
+        if seconds > 0:  # else its checkpoint is older than it: it kept nothing
+            record_segment(work_dir, seconds, int(note["threads"]), note["machine"],
+                           " to its last checkpoint (failed or killed)")
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    forget_training(work_dir)
+
+
+def forget_training(work_dir):
+    try:
+        os.remove(os.path.join(work_dir, TRAINING_MARKER))
+    except OSError:
+        pass
 
 
 def segments(run_dir):
@@ -601,6 +639,7 @@ def finish(run):
     seconds = time.time() - run.started
     if rc == 0 and last_step(run.work_dir) == run.total:
         record_segment(run.work_dir, seconds, run.threads)
+        forget_training(run.work_dir)
         total_seconds = sum(s for s, _ in segments(run.work_dir))
         try:
             publish(run, total_seconds)
@@ -615,6 +654,8 @@ def finish(run):
         run.failure = f"exit {rc}, see {run.work_dir}/stdout.log"
         if state == "stopped":
             record_segment(run.work_dir, seconds, run.threads)
+            forget_training(run.work_dir)
+        # a failed training keeps its note: the run's next start counts it up to its last checkpoint
     run.lock.close()
     return state
 
