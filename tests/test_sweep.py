@@ -291,7 +291,7 @@ def test_a_killed_training_counts_in_done_up_to_its_last_checkpoint(tmp_path):
     run.log.close()
     run.lock.close()
     ckpt, step = run.checkpoint()
-    assert step == 300
+    assert 0 < step < 900  # 300, or 600 where the training got there before the kill
     kept_until = os.path.getmtime(ckpt)  # the resumed training writes its checkpoints to the same path
     assert sweep.main([path, "--scratch", str(tmp_path / "s"), "--checkpoint-every", "300"]) == 0
     seed1 = tmp_path / "out" / ENV / "matd3" / "seed1"
@@ -304,6 +304,43 @@ def test_a_killed_training_counts_in_done_up_to_its_last_checkpoint(tmp_path):
     total = sum(float(line.split()[0]) for line in lines)
     assert abs(float((seed1 / "DONE").read_text().split()[0]) - total) <= 1
     assert not (seed1 / sweep.TRAINING_MARKER).exists()
+
+
+def test_an_aborted_training_counts_up_to_its_last_checkpoint(tmp_path):
+    """A second SIGTERM aborts a training without a checkpoint, and it too exits 75: its seconds after its last
+    periodic checkpoint trained steps that are lost, so `seconds` counts it up to that checkpoint only."""
+    path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1])
+    run = sweep.plan(sweep.load_sweep(path), str(tmp_path / "out"), str(tmp_path / "s"))[0]
+    ckpt = os.path.join(run.work_dir, "runs", "r", "checkpoint.pt")
+    os.makedirs(os.path.dirname(ckpt))
+    open(ckpt, "w").close()
+    now = time.time()
+    run.started, run.threads = now - 100, 1
+    os.utime(ckpt, (now - 60, now - 60))  # its last checkpoint 40 s after its start, 60 s before its exit
+    sweep.mark_training(run.work_dir, run.started, 1)
+    run.proc, run.log, run.lock = argparse.Namespace(returncode=sweep.EXIT_STOPPED), open(os.devnull, "w"), open(os.devnull)
+    assert sweep.finish(run) == "stopped"
+    assert [round(s) for s, _ in sweep.segments(run.work_dir)] == [40]
+    assert not os.path.exists(os.path.join(run.work_dir, sweep.TRAINING_MARKER))  # counted: not again at the next start
+
+
+def test_a_training_that_outlives_its_sweep_keeps_its_folder_locked(tmp_path):
+    """kill -9 of the sweep alone leaves its training running (a session of its own): a rerun must not start a
+    second training in the same folder, so the training holds the run's lock until it exits."""
+    path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", [1], LONG)
+    runs = lambda: sweep.plan(sweep.load_sweep(path), str(tmp_path / "out"), str(tmp_path / "s"))  # noqa: E731
+    run = runs()[0]
+    proc = sweep.start(run, 300)
+    run.lock.close()  # the sweep's own handle is gone, as when it is killed
+    try:
+        again = runs()[0]
+        assert sweep.held_elsewhere(again) and sweep.start(again, 300) is None
+        assert again.skipped == "its scratch folder is in use by another sweep"
+    finally:
+        proc.kill()
+        proc.wait()
+        run.log.close()
+    assert not sweep.held_elsewhere(runs()[0])  # free once the training has gone
 
 
 def test_raised_budget_extends_finished_runs(tmp_path, capsys):

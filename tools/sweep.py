@@ -20,9 +20,9 @@ Where things live:
 - Once it has run to its `--total-timesteps`, its results are published to
   `<out>/<env_id>/<label>/seed<seed>/`: `flags.json` (its command), the script's `runs/<run_name>/`
   (eval.csv, TensorBoard events, the final model; no checkpoint), `stdout.log`, `mechanisms.csv`
-  (the aep/hsp/ddu scalars, read from TensorBoard), `seconds` (a line per training: its wall seconds, the CPU
-  and the torch threads; one that failed or was killed counts up to its last checkpoint) and last a `DONE`
-  marker (the seconds in all, the steps).
+  (the aep/hsp/ddu scalars, read from TensorBoard), `seconds` (a line per training that kept steps: its wall
+  seconds, the CPU and the torch threads; one that failed, was aborted or was killed counts up to its last
+  checkpoint) and last a `DONE` marker (the seconds in all, the steps).
 
 A run is finished only when it has `DONE` and its eval.csv reaches the sweep's budget. A rerun of
 the same command skips finished runs, resumes unfinished ones from their latest checkpoint
@@ -207,10 +207,12 @@ class Run:
 
     def checkpoint(self):
         """(path, step) of the scratch checkpoint, or (None, 0)."""
+        path = self.checkpoint_path()
+        return (path, checkpoint_step(path)) if path else (None, 0)
+
+    def checkpoint_path(self):
         paths = glob.glob(os.path.join(self.work_dir, "runs", "*", "checkpoint.pt"))
-        if not paths:
-            return None, 0
-        return paths[0], checkpoint_step(paths[0])
+        return paths[0] if paths else None
 
 
 def last_step(run_dir):
@@ -263,7 +265,8 @@ def publish(run, seconds):
     rename the copy into place: the out folder never holds a DONE without everything before it."""
     tmp = run.out_dir + ".publishing"
     shutil.rmtree(tmp, ignore_errors=True)
-    shutil.copytree(run.work_dir, tmp, ignore=shutil.ignore_patterns("checkpoint.pt*", ".lock", "*.tmp"))
+    skip = shutil.ignore_patterns("checkpoint.pt*", ".lock", "*.tmp", TRAINING_MARKER)
+    shutil.copytree(run.work_dir, tmp, ignore=skip)
     extract_mechanisms(tmp)
     with open(os.path.join(tmp, "DONE"), "w") as f:
         f.write(f"{seconds:.0f} s, {run.total} steps\n")
@@ -526,7 +529,10 @@ def start(run, checkpoint_every):
     run.log.write(f"# sweep: {' '.join(cmd)}\n")
     run.log.flush()
     # a session of its own: a Ctrl-C in the terminal reaches the sweep only, which forwards one signal
-    run.proc = subprocess.Popen(cmd, cwd=run.work_dir, stdout=run.log, stderr=subprocess.STDOUT, start_new_session=True)
+    # the training inherits the lock: if the sweep dies (kill -9) and the training lives on, a rerun finds its
+    # folder in use and leaves it alone instead of starting a second training that writes the same files
+    run.proc = subprocess.Popen(cmd, cwd=run.work_dir, stdout=run.log, stderr=subprocess.STDOUT, start_new_session=True,
+                                pass_fds=(lock.fileno(),))
     return run.proc
 
 
@@ -571,10 +577,11 @@ def machine():
 
 
 def record_segment(work_dir, seconds, threads, where=None, how=""):
-    """Append a training that finished or stopped with its checkpoint (or, `how`, one that did not) to its run's
-    `seconds` file (published beside DONE): its wall seconds, the machine and its torch threads. DONE's seconds are the sum of the lines
-    (older files have the seconds alone: those trainings had one thread). A training that failed or was killed
-    is counted when the run next starts, up to its last periodic checkpoint (see count_lost_training)."""
+    """Append a training to its run's `seconds` file (published beside DONE): its wall seconds, the machine and
+    its torch threads; `how` marks one that the run's next start counted (see below). DONE's seconds are the sum
+    of the lines (older files have the seconds alone: those trainings had one thread). A training that failed or
+    was killed is counted when the run next starts, and an aborted one when it exits, up to its last periodic
+    checkpoint (count_lost_training, finish); one that kept no step (no checkpoint of its own) has no line."""
     with open(os.path.join(work_dir, "seconds"), "a") as f:
         f.write(f"{seconds:.1f} s{how} on {where or machine()}, {plural(threads, 'thread')}\n")
 
@@ -599,13 +606,23 @@ def count_lost_training(work_dir, ckpt):
     try:
         with open(path) as f:
             note = json.load(f)
-        seconds = os.path.getmtime(ckpt) - float(note["started"]) if ckpt else 0.0
+        seconds = kept_seconds(ckpt, float(note["started"]))
         if seconds > 0:  # else its checkpoint is older than it: it kept nothing
             record_segment(work_dir, seconds, int(note["threads"]), note["machine"],
                            " to its last checkpoint (failed or killed)")
     except (OSError, ValueError, KeyError, TypeError):
         pass
     forget_training(work_dir)
+
+
+def kept_seconds(ckpt, started):
+    """Seconds from a training's start to its run's checkpoint, the last step it kept; <= 0 where it wrote none.
+    The checkpoint's time is the file system's: on a shared file system whose clock is off from this machine's
+    the count is off by as much."""
+    try:
+        return os.path.getmtime(ckpt) - started if ckpt else 0.0
+    except OSError:
+        return 0.0
 
 
 def forget_training(work_dir):
@@ -653,7 +670,11 @@ def finish(run):
         state = "stopped" if rc == EXIT_STOPPED else "failed"
         run.failure = f"exit {rc}, see {run.work_dir}/stdout.log"
         if state == "stopped":
-            record_segment(run.work_dir, seconds, run.threads)
+            # stopped with a checkpoint of its last step, or aborted (a second SIGTERM; also exit 75) after its last
+            # periodic one: either way what it kept ends at the checkpoint
+            kept = min(seconds, kept_seconds(run.checkpoint_path(), run.started))
+            if kept > 0:
+                record_segment(run.work_dir, kept, run.threads)
             forget_training(run.work_dir)
         # a failed training keeps its note: the run's next start counts it up to its last checkpoint
     run.lock.close()
