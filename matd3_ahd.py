@@ -1288,10 +1288,10 @@ class Run:
             self.write_checkpoint(args.total_timesteps)  # the last step too, so --resume can extend the run
         self.step = args.total_timesteps
         elapsed = time.time() - self.start_time
-        learn_sps = self.timed_updates / (time.time() - self.learn_start) if self.learn_start else float("nan")
+        learning = self.timed_updates / (time.time() - self.learn_start) if self.learn_start else None
+        learn_sps = "n/a" if learning is None else f"{learning:.1f}"  # n/a: no training step in this process
         print(
-            f"done: {self.step} steps in {elapsed:.1f}s, SPS={self.step / elapsed:.1f}, "
-            f"SPS while learning={learn_sps:.1f}"
+            f"done: {self.step} steps in {elapsed:.1f}s, SPS={self.step / elapsed:.1f}, SPS while learning={learn_sps}"
         )
 
     def learning(self, step: int):
