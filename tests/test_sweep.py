@@ -244,9 +244,9 @@ def test_unfinished_run_is_not_done(tmp_path):
 def test_interrupted_sweep_keeps_checkpoints_and_resumes_exactly(signum, tmp_path):
     a = write_sweep(tmp_path / "a.json", tmp_path / "a", [1], LONG)
     assert sweep.main([a, "--scratch", str(tmp_path / "sa"), "--checkpoint-every", "300"]) == 0
-    b = write_sweep(tmp_path / "b.json", tmp_path / "b", [1], LONG)
+    b = write_sweep(tmp_path / "b.json", tmp_path / "b", [1, 2], LONG)  # seed 2 waits for the one worker
     cmd = [sys.executable, os.path.join(ROOT, "tools", "sweep.py"), b, "--scratch", str(tmp_path / "sb"),
-           "--checkpoint-every", "300"]
+           "--checkpoint-every", "300", "--workers", "1"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
     log = []
@@ -259,12 +259,14 @@ def test_interrupted_sweep_keeps_checkpoints_and_resumes_exactly(signum, tmp_pat
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 128 + signum and "Traceback" not in err, out + err
     assert "seed1 stopped (checkpoint kept)" in out and "ETA" not in out.split("stopping")[1]  # no ETA of a stop
-    assert "interrupted after" in out and "0 done, 1 unfinished (checkpoints kept)" in out
+    # only the run that trained has a checkpoint; the one never started is not said to have one
+    assert "interrupted after" in out and "0 done, 1 stopped (checkpoints kept), 1 left for a later sweep" in out
     work = os.path.dirname(log[0])
     assert processes_mentioning(work) == []  # no orphaned training
     assert "stopped at step" in open(log[0]).read()  # it wrote its checkpoint on the forwarded signal
     seed1 = tmp_path / "b" / ENV / "matd3" / "seed1"
     assert not (seed1 / "DONE").exists()
+    b = write_sweep(tmp_path / "b.json", tmp_path / "b", [1], LONG)  # the rerun: seed 1 only, to keep the test short
     assert sweep.main([b, "--scratch", str(tmp_path / "sb"), "--dry-run"]) == 0
     assert sweep.main([b, "--scratch", str(tmp_path / "sb"), "--checkpoint-every", "300"]) == 0
     assert "resuming" in open(log[0]).read()

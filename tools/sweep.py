@@ -980,8 +980,12 @@ def run_all(runs, todo, out, rates, cli, t0=None):
             print(f"{run.name} {what} in {(time.time() - run.started) / 60:.1f} min; {status}", flush=True)
     if interrupt.signals:
         done = sum(r.finished() for r in runs)  # with the runs another sweep finished meanwhile
-        print(f"sweep interrupted after {(time.time() - t0) / 60:.1f} min: {done} done, {len(runs) - done} unfinished "
-              "(checkpoints kept); rerun the same command to resume them", flush=True)
+        left = [r for r in runs if not r.finished() and r not in failed + stopped]  # never started by this sweep
+        parts = [f"{done} done"] + ([f"{len(failed)} failed"] if failed else [])
+        parts += [f"{len(stopped)} stopped (checkpoints kept)"] if stopped else []
+        parts += [f"{len(left)} left for a later sweep"] if left else []
+        print(f"sweep interrupted after {(time.time() - t0) / 60:.1f} min: {', '.join(parts)}; rerun the same "
+              "command to resume them", flush=True)
         return interrupt.status()
     elapsed = (time.time() - t0) / 60
     if time_up or no_time or stopped:  # stopped: by the time limit, or early for a run that fits
