@@ -40,21 +40,22 @@ training about 1.3x faster, and W workers then use W x T cores. A run's numbers 
 between thread counts, as between CPUs.
 
 A machine lent for a while (a laptop until morning, a cloud or session time limit): `--stop-after MIN`
-starts only the runs that the measured speed (steps/s of the finished runs of the same env id and
-label, stage 1's for a new stage) says will finish within MIN minutes of the sweep's start, with a
-10% margin. Runs still go seed by seed, but within a seed the longest run that fits starts first,
-so that long runs take the start of the time and short ones fill its end; a run that no longer
-fits is left for a later sweep. The speeds were measured where those runs trained; once a training
-here has run 3 minutes, its speed over the measured one of its (env id, label) scales the
-predictions of the pairs not yet finished here (the slowest such ratio, never above 1: rather a run
-left for later than one stopped), and a training that at its speed here would need more than the
-time left (with the margin) is stopped at once, with its checkpoint, if that frees its worker for a
-queued run that fits. At MIN minutes a training still running is stopped as by Ctrl-C,
-with its checkpoint, and nothing more starts. Where a machine's scratch folder does not outlive its time
-limit, this is what keeps a long run from being lost. Leave a few minutes between MIN and a hard
-limit: the stopped trainings still write their checkpoints, replay buffer included. Exit status: 1
-if a run failed, else 75 if the time limit stopped a training, else 0 (runs may be left for later;
-the last line says how many).
+starts only the runs that the measured speed (the fastest steps/s that a finished run of the same env id
+and label trained at, in the out folder or a sibling such as stage 1's) says will finish within MIN
+minutes of the sweep's start, with a 10% margin. Runs still go seed by seed, but within a seed the
+longest run that fits starts first, so that long runs take the start of the time and short ones fill its
+end; a run that no longer fits is left for a later sweep. The speeds were measured where those runs
+trained (the fastest, as a slower run of the same pair was slowed by its machine or a training beside
+it); once a training here has run 3 minutes, its speed over the measured one of its (env id, label)
+scales the predictions of the pairs not yet finished here (the slowest such ratio, never above 1: rather
+a run left for later than one stopped; a pair finished here from step 0 is predicted at its own speed),
+and a training that at its speed here would need more than the time left (with the margin) is stopped at
+once, with its checkpoint, if that frees its worker for a queued run that fits. At MIN minutes a
+training still running is stopped as by Ctrl-C, with its checkpoint, and nothing more starts. Where a
+machine's scratch folder does not outlive its time limit, this is what keeps a long run from being lost.
+Leave a few minutes between MIN and a hard limit: the stopped trainings still write their checkpoints,
+replay buffer included. Exit status: 1 if a run failed, else 75 if the time limit stopped a training,
+else 0 (runs may be left for later; the last line says how many).
 
 `--stop-after MIN --fill`: a worker that no queued run fits in the time left does not idle: it
 starts the run with the most steps done (a checkpoint from an earlier sweep), else the longest of the
@@ -238,8 +239,14 @@ def checkpoint_step(path):
 
 
 def plan(sweep, out, scratch):
-    return [Run(out, scratch, env_id, label, cmd, sweep["flags"], seed)
+    runs = [Run(out, scratch, env_id, label, cmd, sweep["flags"], seed)
             for env_id in sweep["env_ids"] for label, cmd in sweep["algorithms"].items() for seed in sweep["seeds"]]
+    for run in runs:  # the sweep's other labels of the same script, the fewest differing flags first (rate_of)
+        cmd = sweep["algorithms"][run.label]
+        kin = [(len(set(cmd[1:]) ^ set(other[1:])), label) for label, other in sweep["algorithms"].items()
+               if label != run.label and other[0] == cmd[0]]
+        run.kin = [label for _, label in sorted(kin, key=lambda k: k[0])]
+    return runs
 
 
 def extract_mechanisms(run_dir):
@@ -284,38 +291,54 @@ def why(error):
 
 
 def measured_rate(out_dirs, threads=None):
-    """Env steps per second of finished runs, {(env_id, label): steps/s}, from their DONE markers; with `threads`,
-    only of the runs that trained with that many torch threads throughout."""
+    """Env steps per second of each finished run, {(env_id, label): [steps/s, ...]}, from their DONE markers; with
+    `threads`, only of the runs that trained with that many torch threads throughout."""
     rates = {}
-    for done in glob.glob(os.path.join(out_dirs, "*", "*", "seed*", "DONE")):
-        try:
-            seconds = float(open(done).read().split()[0])
-        except (OSError, ValueError, IndexError):
-            continue
+    for done in sorted(glob.glob(os.path.join(out_dirs, "*", "*", "seed*", "DONE"))):
         run_dir = os.path.dirname(done)
-        if threads is not None and set(segment_threads(run_dir)) != {threads}:
+        rate = run_rate(run_dir)
+        if rate is None or threads is not None and set(segment_threads(run_dir)) != {threads}:
             continue
-        steps = last_step(run_dir)
         label_dir = os.path.dirname(run_dir)
         key = (os.path.basename(os.path.dirname(label_dir)), os.path.basename(label_dir))
-        if seconds > 0 and steps > 0:
-            rates.setdefault(key, []).append(steps / seconds)
-    return {k: sum(v) / len(v) for k, v in rates.items()}
+        rates.setdefault(key, []).append(rate)
+    return rates
+
+
+def run_rate(run_dir):
+    """A published run's env steps per second: its last evaluated step over DONE's seconds; None if unreadable."""
+    try:
+        with open(os.path.join(run_dir, "DONE")) as f:
+            seconds = float(f.read().split()[0])
+    except (OSError, ValueError, IndexError):
+        return None
+    steps = last_step(run_dir)
+    return steps / seconds if seconds > 0 and steps > 0 else None
 
 
 def known_rates(out, threads=1):
-    """The speeds predictions use, {(env id, label): steps/s}: of the finished runs that trained with `threads`
-    torch threads throughout, those of `out` over those of its sibling folders (a new stage-2 folder borrows
-    stage 1's speed; a rate is per env step, so the budget does not matter); a pair with no such run borrows
-    the speed of its runs with other or mixed thread counts (out's over its siblings'). The thread count
-    counts before the folder: two threads are about 1.3x faster than one."""
+    """The speeds predictions use, {(env id, label): steps/s}: the fastest that a finished run of the pair trained at,
+    in `out` or its sibling folders (a new stage-2 folder borrows stage 1's speeds; a rate is per env step, so the
+    budget does not matter), of the runs that trained with `threads` torch threads throughout; a pair with no such
+    run, the fastest of its runs with other or mixed thread counts. The fastest, not the mean: the same code trains
+    about 2x slower on some of the machines this project has been lent, and 0.55x with a second training beside it,
+    so a slower run says what else slowed it, not what the pair costs. A sweep scales these down (never up) by its
+    own trainings' speed (run_all), which is where that machine's load comes in. The thread count counts first:
+    two threads are about 1.3x faster than one."""
     rates = {}
-    siblings = [d for d in sorted(glob.glob(os.path.join(os.path.dirname(out), "*")))
-                if os.path.isdir(d) and os.path.abspath(d) != os.path.abspath(out)]
     for same in (None, threads):  # any thread count, then overridden by the runs with this one
-        for folder in [*siblings, out]:
-            rates.update(measured_rate(folder, same))
+        found = {}
+        for folder in [*sibling_folders(out), out]:
+            for key, values in measured_rate(folder, same).items():
+                found.setdefault(key, []).extend(values)
+        rates.update({key: max(values) for key, values in found.items()})
     return rates
+
+
+def sibling_folders(out):
+    """The other folders beside `out` (results/paper_first beside results/paper_full)."""
+    return [d for d in sorted(glob.glob(os.path.join(os.path.dirname(out), "*")))
+            if os.path.isdir(d) and os.path.abspath(d) != os.path.abspath(out)]
 
 
 def progress(run):
@@ -353,8 +376,10 @@ TIME_MARGIN = 1.1  # --stop-after: a run starts only if its predicted minutes ti
 
 def predicted_seconds(run, rates):
     """Seconds a run that has not started yet needs, from the step it starts at (its checkpoint's) to its budget, at
-    the measured speed of its (env id, label), or where it has none the slowest measured speed on its env id (else
-    on any: rather a run left for later than one stopped); None where nothing was measured yet."""
+    the measured speed of its (env id, label); where it has none, at that of the sweep's closest label on its env
+    id (the same script with the fewest other flags: MATD3_AHD for a variant of it), else at the slowest measured
+    speed on its env id (else on any: rather a run left for later than one stopped); None where nothing was
+    measured yet."""
     if not rates:
         return None
     return max(0, run.total - (run.start_step or 0)) / rate_of(run, rates)
@@ -362,8 +387,11 @@ def predicted_seconds(run, rates):
 
 def rate_of(run, rates):
     """The steps/s predictions use for a run (see predicted_seconds); rates must not be empty."""
+    for label in [run.label, *getattr(run, "kin", ())]:
+        if (run.env_id, label) in rates:
+            return rates[(run.env_id, label)]
     same_env = [v for (env_id, _), v in rates.items() if env_id == run.env_id]
-    return rates.get((run.env_id, run.label), min(same_env or rates.values()))
+    return min(same_env or rates.values())
 
 
 LIVE_MIN_SECONDS = 180  # --stop-after: a training's own speed counts once measured over this long
@@ -876,11 +904,11 @@ def run_all(runs, todo, out, rates, cli, t0=None):
     no_time, time_up = [], False  # --stop-after: the runs left for a later sweep; whether it asked trainings to stop
     # --stop-after: first evaluations (live_rate); the speed here over the measured speeds (at most 1); when checked
     marks, factor, shown, checked = {}, None, None, 0.0
-    measured, here_pairs = dict(rates), set()  # the speeds as the sweep started; the pairs finished in this sweep
+    measured, here_rates = dict(rates), {}  # the speeds as the sweep started; those of the pairs trained here
     filling, early = set(), set()  # --fill: the runs started to fill a worker; the runs stopped early for another
 
     def here():  # the speeds as this machine runs them now: those measured elsewhere scaled, its own as they are
-        return {k: v if k in here_pairs or not factor else v * factor for k, v in rates.items()}
+        return {**{k: v * factor if factor else v for k, v in rates.items()}, **here_rates}
 
     if deadline is not None and not rates:
         print(NO_SPEED, flush=True)
@@ -966,8 +994,8 @@ def run_all(runs, todo, out, rates, cli, t0=None):
                 queue.append(run)
             elif state == "stopped":
                 stopped.append(run)
-            if state == "done" and run.start_step == 0:
-                here_pairs.add((run.env_id, run.label))  # trained here from its start: its speed is this machine's
+            if state == "done" and run.start_step == 0 and run_rate(run.out_dir):  # trained here from its start:
+                here_rates[(run.env_id, run.label)] = run_rate(run.out_dir)  # its speed is this machine's
             rates = known_rates(out, getattr(cli, "threads", 1)) or rates
             what = {"done": "done", "stopped": "stopped (checkpoint kept)",
                     "failed": f"FAILED ({run.failure})"}[state]
