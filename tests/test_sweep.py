@@ -416,9 +416,9 @@ def fake_published(folder, label, seconds, lines):
         (run_dir / "seconds").write_text("".join(f"{line}\n" for line in lines))
 
 
-def test_speeds_are_the_fastest_runs_of_the_same_threads_first(tmp_path):
-    """A pair's speed is its fastest finished run's, in out or a sibling folder, of those that trained with the
-    sweep's thread count throughout; else the fastest of its runs with other or mixed thread counts."""
+def test_speeds_are_the_upper_quartile_of_the_runs_with_the_same_threads_first(tmp_path):
+    """A pair's speed is the upper quartile of its finished runs', in out and its sibling folders, of those that
+    trained with the sweep's thread count throughout; else of its runs with other or mixed thread counts."""
     one, two = "100.0 s on a CPU, 2 cores, 1 thread", "60.0 s on a CPU, 2 cores, 2 threads"
     fake_published(tmp_path / "stage1", "a", 100, ["100.0"])  # a line without threads: one thread
     fake_published(tmp_path / "stage1", "b", 100, None)  # no seconds file: one thread
@@ -426,15 +426,13 @@ def test_speeds_are_the_fastest_runs_of_the_same_threads_first(tmp_path):
     fake_published(tmp_path / "stage2", "b", 50, [two])
     fake_published(tmp_path / "stage1", "c", 100, [one])
     fake_published(tmp_path / "stage2", "c", 160, [one, two])  # mixed: counts for no thread count of its own
+    # (with 2 threads, c has no run of its own count: the upper quartile of 3.0 and 1.875 of any count)
     fake_published(tmp_path / "stage1", "d", 100, [one])
-    fake_published(tmp_path / "stage2", "d", 150, [one])  # slower (another machine, a training beside it): not used
-    fake_published(tmp_path / "stage1", "e", 100, [one])
-    fake_published(tmp_path / "stage2", "e", 75, [one])  # faster: out's or not, the fastest counts
+    fake_published(tmp_path / "stage2", "d", 150, [one])  # 2.0 and 3.0: their upper quartile, not out's first
     out = str(tmp_path / "stage2")
-    assert sweep.known_rates(out, 1) == {(ENV, "a"): 3.0, (ENV, "b"): 3.0, (ENV, "c"): 3.0, (ENV, "d"): 3.0,
-                                         (ENV, "e"): 4.0}
-    assert sweep.known_rates(out, 2) == {(ENV, "a"): 5.0, (ENV, "b"): 6.0, (ENV, "c"): 3.0, (ENV, "d"): 3.0,
-                                         (ENV, "e"): 4.0}
+    assert sweep.known_rates(out, 1) == {(ENV, "a"): 3.0, (ENV, "b"): 3.0, (ENV, "c"): 3.0, (ENV, "d"): 2.75}
+    assert sweep.known_rates(out, 2) == {(ENV, "a"): 5.0, (ENV, "b"): 6.0, (ENV, "c"): 2.71875, (ENV, "d"): 2.75}
+    assert sweep.upper_quartile([4.0, 1.0, 2.0, 3.0, 5.0]) == 4.0 and sweep.upper_quartile([7.0]) == 7.0
     assert sweep.segment_threads(str(tmp_path / "stage2" / ENV / "c" / "seed1")) == [1, 2]
 
 
@@ -515,11 +513,16 @@ def test_a_pair_never_measured_borrows_the_closest_label_of_its_script(tmp_path)
     not lend its speed."""
     path = tmp_path / "sweep.json"
     algorithms = {"other": ["matd3.py"], "far": ["matd3_ahd.py", "--no-aep", "--no-ddu"],
-                  "base": ["matd3_ahd.py"], "variant": ["matd3_ahd.py", "--hsp-size-exponent", "1"]}
+                  "longer": ["matd3_ahd.py", "--hsp-size-exponent", "1", "--no-aep"],
+                  "base": ["matd3_ahd.py"], "variant": ["matd3_ahd.py", "--hsp-size-exponent", "1"],
+                  "swapped": ["matd3_ahd.py", "--a", "1", "--b", "2"], "swapped2": ["matd3_ahd.py", "--a", "2", "--b", "1"]}
     path.write_text(json.dumps({"out": str(tmp_path / "out"), "algorithms": algorithms, "env_ids": [ENV],
                                 "seeds": [1], "flags": LONG}))  # 900 steps
     runs = {r.label: r for r in sweep.plan(sweep.load_sweep(str(path)), str(tmp_path / "out"), str(tmp_path / "s"))}
-    assert runs["variant"].kin == ["base", "far"] and runs["other"].kin == []
+    # variant: base and longer differ by one flag (a tie: the label with fewer flags first), far by three (its
+    # --hsp-size-exponent 1 and far's two), and so do swapped and swapped2, which have more flags than far
+    assert runs["variant"].kin == ["base", "longer", "far", "swapped", "swapped2"] and runs["other"].kin == []
+    assert runs["swapped"].kin[0] == "base"  # values count with their flags: --a 2 --b 1 is not the same
     rates = {(ENV, "base"): 3.0, (ENV, "far"): 2.0, (ENV, "other"): 1.0, ("other env", "base"): 9.0}
     assert sweep.predicted_seconds(runs["variant"], rates) == 300
     del rates[(ENV, "base")]
@@ -679,12 +682,13 @@ def test_a_training_too_slow_here_gives_its_worker_to_a_run_that_fits(seed2_step
             ": 0 done, 0 failed, 1 stopped (checkpoints kept), 1 left for a later sweep; rerun to go on"), out
 
 
-@pytest.mark.parametrize("seed2_steps", [2000, 4000])
+@pytest.mark.parametrize("seed2_steps", [4000, 6000])
 def test_a_speed_measured_here_is_its_own(seed2_steps, tmp_path, monkeypatch, capsys):
-    """Seed 1 trains here from step 0 at 200 steps/s against a measured 400 (0.5x) and is published at that speed;
-    a sibling's faster run keeps the pair's known speed at 400. Seed 2 is predicted at seed 1's own 200, neither
-    slowed again (0.5 x 200) nor the faster one measured elsewhere (400): with 14 s left, 2000 steps (11 s with the
-    margin) start, 4000 (22 s) do not, though at 400 steps/s they would fit."""
+    """Seed 1 trains here from step 0 against a measured 400 steps/s, at 200 as the sweep watches it (0.5x), and is
+    published at 250 (2000 steps in 8 s); a sibling's faster runs keep the pair's known speed at 400. Seed 2 is
+    predicted at seed 1's own 250: not slowed again (0.5 x 250), nor the scaled known speed (0.5 x 400 = 200), nor
+    the known one (400). With about 19 s left, 4000 steps start (17.6 s with the margin; 22 at 200), and 6000 do
+    not (26.4 s), though at 400 steps/s they would fit (16.5 s)."""
     rates = {(ENV, "matd3"): 400.0}
     runs, started = fake_sweep(tmp_path, monkeypatch, [1, 2], rates=rates,
                                done_s=lambda r: 1.0 if r.seed == 1 else 0.1)
@@ -693,21 +697,21 @@ def test_a_speed_measured_here_is_its_own(seed2_steps, tmp_path, monkeypatch, ca
         r.start_step = 0
     fake_finish = sweep.finish
 
-    def publish(run):  # seed 1 as finish() publishes it: 2000 steps in 10 s
+    def publish(run):  # seed 1 as finish() publishes it: 2000 steps in 8 s
         state = fake_finish(run)
         if state == "done" and run.seed == 1:
-            fake_published(tmp_path / "out", "matd3", 10.0, None)
+            fake_published(tmp_path / "out", "matd3", 8.0, None)
             (tmp_path / "out" / ENV / "matd3" / "seed1" / "runs" / "r" / "eval.csv").write_text(
                 "global_step,team_return\n2000,-1.0\n")
         return state
 
     monkeypatch.setattr(sweep, "finish", publish)
     slow_here(monkeypatch, steps_per_second=200)
-    cli = argparse.Namespace(workers=1, stop_after=0.25, checkpoint_every=100)  # 15 s
-    assert within(30, lambda: sweep.run_all(runs, list(runs), str(tmp_path / "out"), rates, cli)) == 0
+    cli = argparse.Namespace(workers=1, stop_after=20 / 60, checkpoint_every=100)  # 20 s
+    assert within(60, lambda: sweep.run_all(runs, list(runs), str(tmp_path / "out"), rates, cli)) == 0
     out = capsys.readouterr().out
     assert re.search(r"trainings here run at 0\.(4[6-9]|5[0-4])x", out), out
-    assert started == (runs if seed2_steps == 2000 else runs[:1]), out
+    assert started == (runs if seed2_steps == 4000 else runs[:1]), out
 
 
 def test_only_a_measured_pair_sets_the_speed_here(tmp_path, monkeypatch, capsys):

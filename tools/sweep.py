@@ -40,13 +40,14 @@ training about 1.3x faster, and W workers then use W x T cores. A run's numbers 
 between thread counts, as between CPUs.
 
 A machine lent for a while (a laptop until morning, a cloud or session time limit): `--stop-after MIN`
-starts only the runs that the measured speed (the fastest steps/s that a finished run of the same env id
-and label trained at, in the out folder or a sibling such as stage 1's) says will finish within MIN
+starts only the runs that the measured speed (the upper quartile of the steps/s that the finished runs
+of the same env id and label trained at, in the out folder and its siblings such as stage 1's; where
+there are none, those of the sweep's closest label of the same script) says will finish within MIN
 minutes of the sweep's start, with a 10% margin. Runs still go seed by seed, but within a seed the
 longest run that fits starts first, so that long runs take the start of the time and short ones fill its
 end; a run that no longer fits is left for a later sweep. The speeds were measured where those runs
-trained (the fastest, as a slower run of the same pair was slowed by its machine or a training beside
-it); once a training here has run 3 minutes, its speed over the measured one of its (env id, label)
+trained (a slow run was slowed by its machine or a training beside it, and the fastest may be a lucky
+one); once a training here has run 3 minutes, its speed over the measured one of its (env id, label)
 scales the predictions of the pairs not yet finished here (the slowest such ratio, never above 1: rather
 a run left for later than one stopped; a pair finished here from step 0 is predicted at its own speed),
 and a training that at its speed here would need more than the time left (with the margin) is stopped at
@@ -110,6 +111,7 @@ import shlex
 import shutil
 import signal
 import socket
+import statistics
 import subprocess
 import sys
 import time
@@ -184,6 +186,7 @@ class Run:
         self.proc = self.log = self.lock = self.skipped = self.failure = None
         self.started = self.start_step = None
         self.threads = 1  # torch threads of its training (--threads; not part of its identity)
+        self.kin = []  # the sweep's other labels of its script, closest first (plan; rate_of)
 
     def command(self, checkpoint_every):
         """The fresh-start command: the sweep's flags plus its threads, checkpoints and the saved model."""
@@ -241,12 +244,26 @@ def checkpoint_step(path):
 def plan(sweep, out, scratch):
     runs = [Run(out, scratch, env_id, label, cmd, sweep["flags"], seed)
             for env_id in sweep["env_ids"] for label, cmd in sweep["algorithms"].items() for seed in sweep["seeds"]]
-    for run in runs:  # the sweep's other labels of the same script, the fewest differing flags first (rate_of)
+    for run in runs:  # the sweep's other labels of the same script: fewest differing flags, then fewest flags, first
         cmd = sweep["algorithms"][run.label]
-        kin = [(len(set(cmd[1:]) ^ set(other[1:])), label) for label, other in sweep["algorithms"].items()
-               if label != run.label and other[0] == cmd[0]]
-        run.kin = [label for _, label in sorted(kin, key=lambda k: k[0])]
+        kin = [(len(flag_values(cmd[1:]) ^ flag_values(other[1:])), len(other), label)
+               for label, other in sweep["algorithms"].items() if label != run.label and other[0] == cmd[0]]
+        run.kin = [label for *_, label in sorted(kin, key=lambda k: k[:2])]
     return runs
+
+
+def flag_values(args):
+    """A command line's {(flag, its value or None)}: `--a 1 --b` -> {("--a", "1"), ("--b", None)}."""
+    pairs, flag, valued = set(), None, True
+    for token in [*args, "--"]:  # the "--" ends the last flag
+        if token.startswith("--"):
+            if not valued:
+                pairs.add((flag, None))
+            flag, valued = token, False
+        else:
+            pairs.add((flag, token))
+            valued = True
+    return pairs
 
 
 def extract_mechanisms(run_dir):
@@ -317,22 +334,28 @@ def run_rate(run_dir):
 
 
 def known_rates(out, threads=1):
-    """The speeds predictions use, {(env id, label): steps/s}: the fastest that a finished run of the pair trained at,
-    in `out` or its sibling folders (a new stage-2 folder borrows stage 1's speeds; a rate is per env step, so the
-    budget does not matter), of the runs that trained with `threads` torch threads throughout; a pair with no such
-    run, the fastest of its runs with other or mixed thread counts. The fastest, not the mean: the same code trains
-    about 2x slower on some of the machines this project has been lent, and 0.55x with a second training beside it,
-    so a slower run says what else slowed it, not what the pair costs. A sweep scales these down (never up) by its
-    own trainings' speed (run_all), which is where that machine's load comes in. The thread count counts first:
-    two threads are about 1.3x faster than one."""
+    """The speeds predictions use, {(env id, label): steps/s}: the upper quartile of the speeds its finished runs
+    trained at, in `out` and its sibling folders (a new stage-2 folder borrows stage 1's speeds; a rate is per env
+    step, so the budget does not matter), of the runs that trained with `threads` torch threads throughout; a pair
+    with no such run, that of its runs with other or mixed thread counts. Not the mean, nor out's own first: the
+    same code trains about 2x slower on some of the machines this project has been lent, and at 0.55x with a second
+    training beside it, so a slow run says what slowed it, not what the pair costs; and not the fastest, which may
+    be a lucky one (one of a pair's runs trained 1.3-2x faster than its others). A sweep scales these down (never
+    up) by its own trainings' speed (run_all): that is where this machine and its load come in. The thread count
+    counts first: two threads are about 1.3x faster than one."""
     rates = {}
     for same in (None, threads):  # any thread count, then overridden by the runs with this one
         found = {}
         for folder in [*sibling_folders(out), out]:
             for key, values in measured_rate(folder, same).items():
                 found.setdefault(key, []).extend(values)
-        rates.update({key: max(values) for key, values in found.items()})
+        rates.update({key: upper_quartile(values) for key, values in found.items()})
     return rates
+
+
+def upper_quartile(values):
+    """The 75th percentile (linear between the sorted values; the value itself for one)."""
+    return values[0] if len(values) == 1 else statistics.quantiles(values, n=4, method="inclusive")[2]
 
 
 def sibling_folders(out):
@@ -476,13 +499,12 @@ def minutes(seconds):
 
 
 def eta_text(runs_left, rates, workers):
-    """Total ETA of the runs left (with the steps each still needs) from the measured steps/s."""
+    """Total ETA of the runs left (with the steps each still needs) from the measured steps/s (rate_of)."""
     if not runs_left:
         return "ETA 0 min"
     if not rates:
         return "ETA unknown until a run finishes"
-    mean = sum(rates.values()) / len(rates)
-    seconds = sum(steps / rates.get((r.env_id, r.label), mean) for r, steps in runs_left)
+    seconds = sum(steps / rate_of(r, rates) for r, steps in runs_left)
     return f"ETA {seconds / max(1, min(workers, len(runs_left))) / 60:.0f} min"
 
 
@@ -994,8 +1016,9 @@ def run_all(runs, todo, out, rates, cli, t0=None):
                 queue.append(run)
             elif state == "stopped":
                 stopped.append(run)
-            if state == "done" and run.start_step == 0 and run_rate(run.out_dir):  # trained here from its start:
-                here_rates[(run.env_id, run.label)] = run_rate(run.out_dir)  # its speed is this machine's
+            own = run_rate(run.out_dir) if state == "done" and run.start_step == 0 else None
+            if own:  # trained here from its start: its speed is this machine's (the latest such run's: the load now)
+                here_rates[(run.env_id, run.label)] = own
             rates = known_rates(out, getattr(cli, "threads", 1)) or rates
             what = {"done": "done", "stopped": "stopped (checkpoint kept)",
                     "failed": f"FAILED ({run.failure})"}[state]
