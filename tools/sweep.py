@@ -410,7 +410,7 @@ def predicted_seconds(run, rates):
 
 def rate_of(run, rates):
     """The steps/s predictions use for a run (see predicted_seconds); rates must not be empty."""
-    for label in [run.label, *getattr(run, "kin", ())]:
+    for label in [run.label, *run.kin]:
         if (run.env_id, label) in rates:
             return rates[(run.env_id, label)]
     same_env = [v for (env_id, _), v in rates.items() if env_id == run.env_id]
