@@ -9,9 +9,15 @@ Exact equality holds only on the CPU kind a golden was written on (the capabilit
 AVX512, AVX2, ...): on another kind the vector kernels round float sums differently and training
 amplifies that at once (measured between AVX512 goldens and an AVX2 machine: up to 0.5% at the first
 evaluation, 39% at the third), so no tolerance separates rounding from a real change. Hence one
-golden per kind, `<case>.<capability>.json`, each written from the same commit's code; on a kind
+golden per kind, `<case>.<kind>.json`, each written from the same commit's code; on a kind
 with none the test is skipped and says how to write one. Write one only for code that passes the
 goldens of an existing kind, so that all of them pin the same maths.
+
+The kind is torch's capability, except that an AVX512 processor not made by Intel is `AVX512-AMD`:
+torch's own kernels take their AVX512 code there, but MKL (the matrix products) takes its AVX512
+code only on Intel processors. Measured on an AVX512 AMD EPYC: the AVX512 goldens (written on an
+Intel Xeon) differ from its first evaluation on, while with `ATEN_CPU_CAPABILITY=avx2` it
+reproduces the AVX2 goldens exactly, so its products round as on an AVX2 machine.
 """
 import json
 import os
@@ -43,29 +49,48 @@ def golden_run(script, flags, cwd):
     return {"eval_csv": eval_csv, "final_losses": losses}
 
 
-def golden_path(name, capability):
-    return os.path.join(GOLDEN_DIR, f"{name}.{capability}.json")
+def cpu_vendor():
+    """The processor's vendor id (GenuineIntel, AuthenticAMD, ...), "" where /proc/cpuinfo has none."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("vendor_id"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return ""
+
+
+def cpu_kind(capability, vendor):
+    """The kind a golden is exact on: the capability, and AVX512 apart from Intel (see the docstring)."""
+    if capability.startswith("AVX512") and vendor != "GenuineIntel":
+        return f"{capability}-AMD" if vendor == "AuthenticAMD" else f"{capability}-{vendor or 'unknown'}"
+    return capability
+
+
+def golden_path(name, kind):
+    return os.path.join(GOLDEN_DIR, f"{name}.{kind}.json")
 
 
 @pytest.mark.parametrize("name", sorted(CASES))
 def test_golden_run_reproduces(name, tmp_path):
     script, flags = CASES[name]
-    capability = torch.backends.cpu.get_cpu_capability()
-    path = golden_path(name, capability)
+    kind = cpu_kind(torch.backends.cpu.get_cpu_capability(), cpu_vendor())
+    path = golden_path(name, kind)
     if not os.environ.get("GOLDEN_REGEN") and not os.path.exists(path):
         kinds = sorted(f.split(".")[1] for f in os.listdir(GOLDEN_DIR) if f.startswith(f"{name}."))
-        pytest.skip(f"no golden for CPU kind {capability} (there are: {', '.join(kinds)}); write one with "
+        pytest.skip(f"no golden for CPU kind {kind} (there are: {', '.join(kinds)}); write one with "
                     "GOLDEN_REGEN=1 from code that passes on one of those")
     got = golden_run(script, flags, tmp_path)
     if os.environ.get("GOLDEN_REGEN"):
         with open(path, "w") as f:
-            json.dump({"script": script, "flags": flags, "cpu_capability": capability, "torch": torch.__version__,
+            json.dump({"script": script, "flags": flags, "cpu_capability": kind, "torch": torch.__version__,
                        **got}, f, indent=1)
         pytest.skip(f"wrote {path}")
     with open(path) as f:
         want = json.load(f)
     assert want["flags"] == flags, "the golden was written with other flags: regenerate it on purpose"
-    assert want["cpu_capability"] == capability
+    assert want["cpu_capability"] == kind
     assert got["eval_csv"] == want["eval_csv"]
     assert got["final_losses"] == want["final_losses"]
 
@@ -79,3 +104,11 @@ def test_every_cpu_kind_has_a_golden_of_every_case():
         for name in CASES:
             with open(golden_path(name, kind)) as f:
                 assert json.load(f)["cpu_capability"] == kind
+
+
+def test_cpu_kind_keeps_intel_and_avx2_and_parts_amd_avx512():
+    assert cpu_kind("AVX512", "GenuineIntel") == "AVX512"
+    assert cpu_kind("AVX2", "GenuineIntel") == "AVX2"
+    assert cpu_kind("AVX2", "AuthenticAMD") == "AVX2"
+    assert cpu_kind("AVX512", "AuthenticAMD") == "AVX512-AMD"
+    assert cpu_kind("AVX512", "") == "AVX512-unknown"
