@@ -83,7 +83,7 @@ def test_golden_run_reproduces(name, tmp_path):
                     "GOLDEN_REGEN=1 from code that passes on one of those")
     got = golden_run(script, flags, tmp_path)
     if os.environ.get("GOLDEN_REGEN"):
-        with open(path, "w") as f:
+        with open(path, "w") as f:  # the key "cpu_capability" holds the kind (its name predates AVX512-AMD)
             json.dump({"script": script, "flags": flags, "cpu_capability": kind, "torch": torch.__version__,
                        **got}, f, indent=1)
         pytest.skip(f"wrote {path}")
