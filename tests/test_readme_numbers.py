@@ -113,3 +113,78 @@ def test_the_checker_finds_stale_and_accepts_rounded_quotes():
     ]
     for text in stale:
         assert stale_quotes(text, [report]) == [text], text
+
+
+# The README's table of stage-2 runs (task, label, seed, minutes, pieces) against results/paper_full.
+TASKS = {"speaker-listener": "simple_speaker_listener_v4", "spread": "simple_spread_v3",
+         "multigoal": "simple_spread_multigoal"}
+RUN_ROW = re.compile(
+    r"^\| (?P<task>[\w-]+) \| `(?P<label>\w+)` \| (?P<seed>\d+) \| (?P<minutes>\d+) \| (?P<pieces>\d+) \|", re.M)
+RUN_COUNT = re.compile(r"\*\*have (\d+) of their 60\s+runs\*\*")
+RUN_RANGE = re.compile(r"the runs took (\d+)-(\d+) min each")
+
+
+def readme_runs(readme):
+    """{(env id, label, seed): (minutes, pieces)} of the README's run table."""
+    rows = {}
+    for m in RUN_ROW.finditer(readme):
+        key = (TASKS[m["task"]], m["label"], int(m["seed"]))
+        assert key not in rows, f"{key} twice in the README's run table"
+        rows[key] = (int(m["minutes"]), int(m["pieces"]))
+    return rows
+
+
+def committed_runs(folder):
+    """{(env id, label, seed): (minutes, pieces)} from each finished run's DONE and seconds files."""
+    runs = {}
+    for done in glob.glob(os.path.join(folder, "*", "*", "seed*", "DONE")):
+        run = os.path.dirname(done)
+        env_id, label = run.split(os.sep)[-3:-1]
+        with open(done) as f:
+            seconds = float(f.read().split()[0])
+        with open(os.path.join(run, "seconds")) as f:
+            pieces = sum(1 for line in f if line.strip())
+        runs[(env_id, label, int(os.path.basename(run)[len("seed"):]))] = (round(seconds / 60), pieces)
+    return runs
+
+
+def run_table_errors(readme, runs):
+    rows = readme_runs(readme)
+    errors = [f"{key}: README {rows.get(key)}, committed {runs.get(key)}"
+              for key in sorted(set(rows) | set(runs)) if rows.get(key) != runs.get(key)]
+    count = RUN_COUNT.search(readme)
+    if count is None or int(count[1]) != len(runs):
+        errors.append(f"run count: README {count and count[1]}, committed {len(runs)}")
+    spread = RUN_RANGE.search(readme)
+    minutes = [m for m, _ in runs.values()]
+    if minutes and (spread is None or (int(spread[1]), int(spread[2])) != (min(minutes), max(minutes))):
+        errors.append(f"range: README {spread and spread.groups()}, committed {min(minutes)}-{max(minutes)}")
+    return errors
+
+
+def test_the_readme_run_table_is_the_committed_stage_2_runs():
+    with open(os.path.join(ROOT, "README.md")) as f:
+        readme = f.read()
+    runs = committed_runs(os.path.join(ROOT, "results", "paper_full"))
+    assert len(runs) >= 17
+    assert run_table_errors(readme, runs) == []
+
+
+def test_the_run_table_check_finds_a_missing_a_stale_and_an_extra_row(tmp_path):
+    for label, seed, seconds, pieces in [("maddpg", 1, 6840.0, 1), ("matd3", 2, 10472.4, 2)]:
+        run = tmp_path / "simple_spread_v3" / label / f"seed{seed}"
+        run.mkdir(parents=True)
+        (run / "DONE").write_text(f"{seconds:.0f} s, 500000 steps\n")
+        (run / "seconds").write_text("100.0 s on X, 2 cores, 1 thread\n" * pieces)
+    runs = committed_runs(str(tmp_path))
+    assert runs == {("simple_spread_v3", "maddpg", 1): (114, 1), ("simple_spread_v3", "matd3", 2): (175, 2)}
+    head = "**have 2 of their 60\nruns**; the runs took 114-175 min each\n"
+    good = "| spread | `maddpg` | 1 | 114 | 1 | EPYC |\n| spread | `matd3` | 2 | 175 | 2 | Xeon |\n"
+    assert run_table_errors(head + good, runs) == []
+    assert len(run_table_errors(head + good.replace("| 175 |", "| 174 |"), runs)) == 1  # stale minutes
+    assert len(run_table_errors(head + good.replace("| 2 | Xeon", "| 1 | Xeon"), runs)) == 1  # pieces
+    assert len(run_table_errors(head + good.splitlines(True)[0], runs)) == 1  # a run missing
+    extra = good + "| multigoal | `matd3` | 1 | 105 | 2 | EPYC |\n"
+    assert len(run_table_errors(head + extra, runs)) == 1  # a row no run backs
+    assert len(run_table_errors(head.replace("have 2", "have 3") + good, runs)) == 1  # the count
+    assert len(run_table_errors(head.replace("114-175", "57-175") + good, runs)) == 1  # the range
