@@ -19,8 +19,11 @@ import sweep  # noqa: E402
 
 ENV = "simple_speaker_listener_v4"
 SLURM_LOCAL = os.path.join(ROOT, "tools", "slurm_local.sh")
-LONG = ["--total-timesteps", "900", "--learning-starts", "64", "--batch-size", "32", "--buffer-size", "2000",
+# long enough that a fast machine is still training when the test signals it at step 300: 900 steps took
+# 2.5 s on an AVX2-only EPYC and finished between the test's poll and its scancel
+LONG = ["--total-timesteps", "3000", "--learning-starts", "64", "--batch-size", "32", "--buffer-size", "2000",
         "--eval-every", "150", "--eval-episodes", "1"]
+TOO_FAST = "its training finished before the signal reached it: raise LONG's --total-timesteps for this machine"
 USERS = "/tmp/matd3_ahd-slurm-tests.json"  # the pytest-xdist workers that use the Slurm of slurm_local.sh now
 
 
@@ -158,8 +161,8 @@ def test_cancelled_task_resumes_and_warned_task_requeues_itself(tmp_path, slurm_
     out, scratch = tmp_path / "slurm", str(tmp_path / "s-slurm")
     path = write_sweep(tmp_path / "slurm.json", out, {"matd3": ["matd3.py"]}, [1, 2], LONG)
     submit(path, scratch, "--checkpoint-every", "150")
-    wait_until(lambda: "step=450" in training_log(scratch, 1) and "step=450" in training_log(scratch, 2),
-               "both trainings to pass step 450")
+    wait_until(lambda: "step=300" in training_log(scratch, 1) and "step=300" in training_log(scratch, 2),
+               "both trainings to pass step 300")
     ((array, _, _), _) = queue(out)
     subprocess.run(["scancel", f"{array}_0"], check=True)
     subprocess.run(["scancel", "--batch", "--signal=USR1", f"{array}_1"], check=True)
@@ -167,7 +170,10 @@ def test_cancelled_task_resumes_and_warned_task_requeues_itself(tmp_path, slurm_
     assert sweep.main([local, "--workers", "2", "--scratch", str(tmp_path / "s-local"),
                        "--checkpoint-every", "150"]) == 0  # meanwhile
     (first,) = glob.glob(str(out / ".slurm" / "*" / "logs"))
-    wait_until(lambda: "rerun the submit command" in open(os.path.join(first, "0.log")).read(), "task 0 to stop")
+    task0 = os.path.join(first, "0.log")
+    wait_until(lambda: "rerun the submit command" in open(task0).read() or "done; published" in open(task0).read(),
+               "task 0 to stop")
+    assert "rerun the submit command" in open(task0).read(), f"task 0: {TOO_FAST}"
     wait_until(lambda: [i for _, i, _ in queue(out)] in ([], ["1"]), "task 0 to leave the queue")
 
     report = status(path, scratch)
@@ -178,10 +184,10 @@ def test_cancelled_task_resumes_and_warned_task_requeues_itself(tmp_path, slurm_
     wait_until(lambda: not queue(out), "both runs to end")
 
     first, again = sorted(glob.glob(str(out / ".slurm" / "*" / "logs")))  # the submission, then the resubmission
+    assert "requeued: it resumes from there" in open(f"{first}/1.log").read(), f"task 1: {TOO_FAST}"
     for seed, log in ((1, f"{again}/0.log"), (2, f"{first}/1.log")):
         assert "resume from step" in open(log).read() and "resuming" in training_log(scratch, seed)
         assert published(out, "matd3", seed) == published(tmp_path / "local", "matd3", seed)
-    assert "requeued: it resumes from there" in open(f"{first}/1.log").read()
     assert "2 finished, 0 running, 0 queued, 0 failed" in status(path, scratch)
 
 
