@@ -19,10 +19,8 @@ Everything below the `INFRASTRUCTURE` line is plumbing (flag checks, env padding
 checkpoints and resume, signals) that a reader may skip.
 """
 
-import contextlib
-import csv
 import dataclasses
-import importlib
+import importlib.metadata
 import math
 import os
 import pickle
@@ -30,7 +28,6 @@ import random
 import re
 import signal
 import sys
-import threading
 import time
 from dataclasses import dataclass
 
@@ -362,40 +359,45 @@ def main(args) -> None:
     """Train (or evaluate, or resume) as the flags say."""
     validate(args)
     args.exp_name = args.exp_name or ("maddpg_aep" if args.aep else "maddpg")  # docs/reading.md section 10
-    device = setup_torch(args)
+    args, ckpt = resume_args(args)  # with --resume: the run's own flags and its checkpoint
     env = make_env(args.env_id)
     spec = EnvSpec(env)
-    args, ckpt = resume(args, spec)  # with --resume: the run's own flags and its checkpoint
     eval_env = make_env(args.env_id, render_mode="rgb_array" if args.capture_video else None)
-    seed_everything(args, eval_env)
+    device = setup(args, eval_env)  # threads, device, seeds
     if args.eval_only:
         return evaluate_saved(args, spec, eval_env, device)
 
     learner = MADDPG(spec, args, device)
     rb = ReplayBuffer(args.buffer_size, spec, device)
     aep = AdaptiveExploration(spec.n, device=device, **prefixed_flags(args, "aep_")) if args.aep else None
-    if args.load:
-        load_actors_into(learner, args, spec, device)
-    obs, _ = env.reset(seed=args.seed)
-    obs_np = spec.obs_array(obs)
+    if args.load:  # start from saved actors (and target actors equal to them)
+        learner.actor.load_state_dict(load_actor(args.load, spec, args.env_id, device).state_dict())
+        learner.target_actor.load_state_dict(learner.actor.state_dict())
+    obs_np = spec.obs_array(env.reset(seed=args.seed)[0])
     mechanisms = {"aep": aep}  # what a checkpoint saves besides the learner and the buffer
     start_step, updates, ep_return = 0, 0, 0.0  # updates: critic updates so far, the paper's t
     if ckpt:
-        start_step, updates, ep_return, obs_np = restore(ckpt, args, learner, rb, env, eval_env, mechanisms)
+        read_saved(args.resume, "resume", spec, args.env_id)  # a checkpoint of this task
+        restore(ckpt, learner, rb, (env, eval_env), mechanisms)
+        start_step, updates, ep_return, obs_np = (ckpt[k] for k in ("global_step", "train_step", "ep_return", "obs"))
+    run_dir, writer = open_run(args, ckpt)  # runs/<run_name>/: TensorBoard, eval.csv, checkpoint.pt, the model
+    clock = {"start": time.time() - (ckpt["elapsed"] if ckpt else 0.0), "learn_step": None}  # SPS and the ETA
 
-    def loop_state():  # the loop's own variables, for checkpoints
-        return {"train_step": updates, "ep_return": ep_return, "obs": obs_np}
+    def save(next_step: int) -> str:  # a checkpoint: everything an exact --resume needs
+        loop = {"global_step": next_step, "train_step": updates, "ep_return": ep_return, "obs": obs_np}
+        state = run_state(args, spec, learner, rb, (env, eval_env), mechanisms) | loop
+        save_checkpoint(f"{run_dir}/checkpoint.pt", state | {"elapsed": time.time() - clock["start"]})
+        return f"{run_dir}/checkpoint.pt"
 
-    run = Run(args, spec, env, eval_env, device, learner, rb, mechanisms, ckpt, loop_state)
-    act_mask = spec.act_mask.to(device)  # no noise on padded action dims
     noise_schedule = (args.exploration_noise, args.exploration_noise_final, args.exploration_noise_decay_steps)
-    with run:
-        for global_step in run.steps(start_step):
+    stop, act_mask, global_step, error = StopFlag(), spec.act_mask.to(device), start_step, None
+    try:
+        for global_step in range(start_step, args.total_timesteps):
             # act: the policy plus Gaussian noise (Table 1, step 5); AEP: one std per agent instead of the schedule
             sigma = aep.sigma.unsqueeze(1) if aep else linear_schedule(*noise_schedule, global_step)
             with torch.no_grad():
                 act = learner.actor(torch.from_numpy(obs_np).to(device).unsqueeze(1)).squeeze(1)
-                act = (act + torch.randn_like(act) * sigma * act_mask).clamp_(-1.0, 1.0)
+                act = (act + torch.randn_like(act) * sigma * act_mask).clamp_(-1.0, 1.0)  # no noise on padding
             actions = act.cpu().numpy()
 
             # step and store; a truncation (the 25-step limit) is not a termination: the target bootstraps
@@ -406,13 +408,12 @@ def main(args) -> None:
             ep_return += sum(rew)
             obs_np = next_obs_np
             if not env.agents:
-                run.log_episode(global_step, ep_return, episode_metrics(infos, spec.agents[0]))
-                obs, _ = env.reset()
-                obs_np, ep_return = spec.obs_array(obs), 0.0
+                log_episode(writer, global_step, ep_return, infos, spec)
+                obs_np, ep_return = spec.obs_array(env.reset()[0]), 0.0
 
             # learn: one critic update per env step; actors and targets every policy_frequency (MADDPG: 1)
             if rb.size > args.learning_starts:
-                run.learning(global_step)
+                clock["learn_step"] = clock["learn_step"] or (global_step, time.time())
                 batch, weights, _ = rb.sample(args.batch_size)
                 qf_loss, td_abs = learner.update_critic(batch, weights)
                 updates += 1
@@ -420,11 +421,26 @@ def main(args) -> None:
                     aep.update(td_abs.mean(1))  # delta_i: mean over the batch of |y_i - Q_i| (section 6)
                 actor_loss = learner.update_actor(batch) if updates % args.policy_frequency == 0 else None
                 if updates % 100 == 0:  # the only host syncs of the update path
-                    log_update(run.writer, global_step, qf_loss, td_abs, actor_loss, sigma, aep)
+                    log_update(writer, global_step, qf_loss, td_abs, actor_loss, sigma, aep)
 
             # evaluate: every eval_every env steps and after the last one (section 5)
             if (global_step + 1) % args.eval_every == 0 or global_step + 1 == args.total_timesteps:
-                run.evaluate(global_step + 1)
+                log_eval(args, writer, run_dir, global_step + 1, learner.actor, spec, eval_env, device, clock)
+
+            # checkpoint every checkpoint_every steps and after the last one; stop here after Ctrl-C or SIGTERM
+            every = args.checkpoint_every
+            if stop.requested or every and ((global_step + 1) % every == 0 or global_step + 1 == args.total_timesteps):
+                save(global_step + 1)
+            if stop.requested:
+                stop.ignore()  # the way out (the model, the logs) is not interrupted
+                say(f"stopped at step {global_step + 1}; {stop_text(args, run_dir)}")
+                break
+        else:
+            say(done_text(args, clock))
+    except (NonFiniteLoss, OSError, KeyboardInterrupt) as e:
+        error = e
+    finally:
+        end_run(error, args, stop, global_step, save, run_dir, writer, learner.actor, spec, (env, eval_env))
 
 
 def log_update(writer, step, qf_loss, td_abs, actor_loss, sigma, aep):
@@ -446,16 +462,12 @@ def log_update(writer, step, qf_loss, td_abs, actor_loss, sigma, aep):
 
 
 # ===== INFRASTRUCTURE =====
-# Everything below is plumbing a reader may skip: flag validation, env padding, evaluation files,
-# checkpoints and resume, signal handling.
-
-# --- Validation: a one-line error naming the flag, never a traceback ---
+# Plumbing a reader may skip: flag checks, envs and their padded layout, evaluation and its files, checkpoints,
+# resume, Ctrl-C. The three scripts carry the same copy of it (tests/test_shared_blocks.py keeps them equal).
 EVAL_SEED_OFFSET = 100_000  # the evaluation env's seed is --seed + this: its own stream
-POSITIVE = (lambda v: v > 0, "must be positive")
-NON_NEGATIVE = (lambda v: v >= 0, "must be >= 0")
-# What every numeric flag the scripts share may be: name -> (test, what it must be). Each script
-# adds its own flags to the table (RULES); check_args reads the table, then the relations between flags.
-COMMON_RULES = {
+EXIT_STOPPED = 75  # exit status of a run stopped early (Ctrl-C, SIGTERM) after writing its checkpoint
+POSITIVE, NON_NEGATIVE = (lambda v: v > 0, "must be positive"), (lambda v: v >= 0, "must be >= 0")
+COMMON_RULES = {  # flag -> (test, what it must be); each script's RULES adds its own flags
     "seed": (lambda v: 0 <= v <= 2**32 - 1 - EVAL_SEED_OFFSET, f"must be in [0, {2**32 - 1 - EVAL_SEED_OFFSET}]"),
     "threads": (lambda v: 1 <= v <= 1024, "must be in [1, 1024]"),
     "gamma": (lambda v: 0 <= v <= 1, "must be in [0, 1]"),
@@ -467,144 +479,81 @@ COMMON_RULES = {
 }
 
 
+def say(text: str):
+    """print, flushed, that survives its reader going away (`python matd3.py | tee log`: Ctrl-C ends tee too)."""
+    try:
+        print(text, flush=True)
+    except BrokenPipeError:  # from now on into /dev/null; the run goes on and stops cleanly
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+
+
 def fail(flag: str, why: str):
     sys.exit(f"error: --{flag.replace('_', '-')} {why}")
 
 
-def check_args(args, rules: dict) -> None:
-    """Every float flag finite, every numeric flag passing its entry of `rules`; then the relations between
-    flags and the files that flags name."""
+def parse_args(argv) -> "Args":
+    """tyro's command line, after a one-line error for a numeric flag whose value is not a number."""
+    kinds = {f"--{f.name.replace('_', '-')}": f.type for f in dataclasses.fields(Args) if f.type in (int, float)}
+    for flag, value in [t.split("=", 1) for t in argv if "=" in t] + list(zip(argv, argv[1:])):
+        try:
+            kinds.get(flag, str)(value)
+        except ValueError:
+            fail(flag[2:], f"needs {'an integer, e.g. 100000' if kinds[flag] is int else 'a number'}, got {value!r}")
+    return tyro.cli(Args, args=argv)
+
+
+def check_args(args, rules: dict, relations: list, unused: dict) -> None:
+    """Every float flag finite, every numeric flag within its rule, then each (bad, flag, why) of `relations`; a
+    warning for each flag set away from its default that does nothing ({name prefix: why, or None})."""
     for name, value in vars(args).items():
         if isinstance(value, float) and not math.isfinite(value):
             fail(name, f"must be a finite number, got {value}")
         if name in rules and not rules[name][0](value):
             fail(name, f"{rules[name][1]}, got {value}")
-    if args.batch_size > args.buffer_size:
-        fail("batch_size", f"({args.batch_size}) must not exceed --buffer-size ({args.buffer_size})")
-    if args.exp_name and (args.exp_name in (".", "..") or any(c in args.exp_name for c in "/\\" + os.sep)):
-        fail("exp_name", f"must be a plain name (no path separator, not '..'), got {args.exp_name!r}")
-    if args.env_id not in KNOWN_ENV_IDS:
-        fail("env_id", f"'{args.env_id}' is unknown; known ids: {', '.join(KNOWN_ENV_IDS)}")
-    if args.eval_only and not args.load:
-        fail("eval_only", "needs --load PATH")
-    if args.load and not os.path.isfile(args.load):
-        fail("load", f"'{args.load}' is not a file")
-    if args.resume and not os.path.isfile(args.resume):
-        fail("resume", f"'{args.resume}' is not a file")
-
-
-def check_learning_starts(args) -> None:
-    """After the flags of each script (theirs name the problem first): a buffer that can never start learning."""
-    if args.learning_starts >= args.buffer_size:
-        fail(
-            "learning_starts",
-            f"({args.learning_starts}) must be below --buffer-size ({args.buffer_size}), or training never starts",
-        )
-
-
-def parse_args(argv) -> "Args":
-    """tyro's command line, with a one-line error for a value that is not a number, and integer-valued
-    scientific notation accepted for the integer flags (`--total-timesteps 1e5`)."""
-    kinds = {}
-    for f in dataclasses.fields(Args):
-        if f.type in (int, float, "int", "float"):
-            for flag in (f"--{f.name.replace('_', '-')}", f"--{f.name}"):
-                kinds[flag] = "int" if f.type in (int, "int") else "float"
-    out, previous = [], None
-    for token in argv:
-        flag, eq, value = token.partition("=")
-        flag, value = (flag, value) if eq else (previous, token)
-        if flag in kinds and not (not eq and token.startswith("--")):
-            try:
-                number = float(value)
-            except ValueError:
-                fail(flag[2:], f"needs {'an integer' if kinds[flag] == 'int' else 'a number'}, got {value!r}")
-            if kinds[flag] == "int" and not re.fullmatch(r"-?[0-9]+", value):
-                if not (math.isfinite(number) and number.is_integer()):
-                    fail(flag[2:], f"needs an integer, got {value!r}")
-                value = str(int(number))  # 1e5 -> 100000
-            token = f"{flag}={value}" if eq else value
-        out.append(token)
-        previous = token if not eq else None
-    return tyro.cli(Args, args=out)
-
-
-AEP_RULES = {
-    "aep_window": (lambda v: 2 <= v <= 1_000_000, "must be in [2, 1000000]"),
-    "aep_m": NON_NEGATIVE,
-    "aep_eta_up": (lambda v: v >= 1, "must be >= 1"),
-    "aep_eta_down": (lambda v: 0 < v <= 1, "must be in (0, 1]"),
-    "aep_sigma_max": POSITIVE,
-    "aep_sigma_min": POSITIVE,
-}
-
-
-def check_aep_args(args) -> None:
-    """The relation between the AEP flags of docs/reading.md section 7 (each flag's own range: AEP_RULES)."""
-    if args.aep_sigma_min > args.aep_sigma_max:
-        fail("aep_sigma_min", f"({args.aep_sigma_min}) must not exceed --aep-sigma-max ({args.aep_sigma_max})")
-
-
-def prefixed_flags(args, prefix: str) -> dict:
-    """The flags whose names start with `prefix`, without it: `--aep-window` -> window (a mechanism's arguments)."""
-    return {name[len(prefix) :]: value for name, value in vars(args).items() if name.startswith(prefix)}
-
-
-RULES = {**COMMON_RULES, **AEP_RULES}  # every numeric flag's allowed values
-
-
-def validate(args) -> None:
-    """Every check of the flags, in order; a one-line error naming the flag on the first bad one."""
-    check_args(args, RULES)
-    check_aep_args(args)
-    check_learning_starts(args)
+    plain = args.exp_name not in (".", "..") and not any(c in args.exp_name for c in "/\\" + os.sep)
+    for bad, flag, why in relations + [
+        (args.batch_size > args.buffer_size, "batch_size", f"({args.batch_size}) must not exceed --buffer-size"),
+        (not plain, "exp_name", f"must be a plain name (no path separator, not '..'), got {args.exp_name!r}"),
+        (args.env_id not in ENV_IDS, "env_id", f"'{args.env_id}' is unknown; known ids: {', '.join(ENV_IDS)}"),
+        (args.eval_only and not args.load, "eval_only", "needs --load PATH"),
+        (args.load and not os.path.isfile(args.load), "load", f"'{args.load}' is not a file"),
+        (args.resume and not os.path.isfile(args.resume), "resume", f"'{args.resume}' is not a file"),
+        (args.learning_starts >= args.buffer_size, "learning_starts", "must be below --buffer-size, or no update runs"),
+    ]:
+        if bad:
+            fail(flag, why)
+    for f in dataclasses.fields(args):
+        why = next((why for prefix, why in unused.items() if why and f.name.startswith(prefix)), None)
+        if why and getattr(args, f.name) != f.default:
+            say(f"warning: --{f.name.replace('_', '-')} does nothing {why}")
 
 
 # --- Envs and the padded layout of the batched networks (docs/reading.md section 1) ---
-# mpe2 tasks with continuous actions; the paper's two are the default ones.
-MPE2_ENV_IDS = tuple(
-    "simple_speaker_listener_v4 simple_spread_v3 simple_v3 simple_reference_v3 simple_adversary_v3 simple_crypto_v3 "
-    "simple_push_v3 simple_tag_v3 simple_world_comm_v3".split()
-)
-MAX_CYCLES = 25
-# Extra env ids live in their own module next to the script, imported only when asked for:
-# env id -> (module, its parallel_env's arguments). The robot tasks keep their own 200-step limit.
-EXTRA_ENVS = {
+MAX_CYCLES = 25  # mpe2's episode length; the paper's two tasks are the default ones
+MPE2_ENV_IDS = "simple_speaker_listener_v4 simple_spread_v3 simple_v3 simple_reference_v3 simple_adversary_v3"
+EXTRA_ENVS = {  # env id -> (a module next to this script, its parallel_env's arguments); robots keep 200 steps
     "simple_spread_multigoal": ("simple_spread_multigoal", {"max_cycles": MAX_CYCLES}),
     "multi_robot_nav": ("multi_robot_nav", {"map_name": "empty"}),
     "multi_robot_nav_obstacles": ("multi_robot_nav", {"map_name": "obstacles"}),
 }
-KNOWN_ENV_IDS = MPE2_ENV_IDS + tuple(EXTRA_ENVS)
+ENV_IDS = (MPE2_ENV_IDS + " simple_crypto_v3 simple_push_v3 simple_tag_v3 simple_world_comm_v3").split() + [*EXTRA_ENVS]
 
 
 def make_env(env_id: str, render_mode=None):
     """A PettingZoo parallel env with continuous actions (mpe2: the 25-step limit, docs/reading.md section 1)."""
-    if env_id in EXTRA_ENVS:
-        name, kwargs = EXTRA_ENVS[env_id]
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as missing:
-            if missing.name != name:  # the module is there but lacks one of its own imports: say which
-                raise
-            sys.exit(f"error: --env-id {env_id} needs {name}.py next to this script")
-        return module.parallel_env(continuous_actions=True, render_mode=render_mode, **kwargs)
+    name, kwargs = EXTRA_ENVS.get(env_id, (f"mpe2.{env_id}", {"max_cycles": MAX_CYCLES}))
     try:
-        module = importlib.import_module(f"mpe2.{env_id}")
+        module = importlib.import_module(name)
     except ModuleNotFoundError as missing:
-        if missing.name != f"mpe2.{env_id}":
+        if missing.name != name:  # the module is there but lacks one of its own imports: say which
             raise
-        from importlib.metadata import version
-
+        if env_id in EXTRA_ENVS:
+            sys.exit(f"error: --env-id {env_id} needs {name}.py next to this script")
         sys.exit(
-            f"error: --env-id {env_id}: mpe2 {version('mpe2')} has no such task (mpe2 1.2 renamed "
-            "simple_spread_v3 and simple_tag_v3 to _v4); install requirements.txt's mpe2<1.2"
+            f"error: --env-id {env_id}: mpe2 {importlib.metadata.version('mpe2')} has no such task (mpe2 1.2 "
+            "renamed simple_spread_v3 and simple_tag_v3 to _v4); install requirements.txt's mpe2<1.2"
         )
-    return module.parallel_env(continuous_actions=True, max_cycles=MAX_CYCLES, render_mode=render_mode)
-
-
-def episode_metrics(infos: dict, agent: str) -> dict:
-    """The env's own end-of-episode numbers, `infos[agent]["episode_metrics"]` (captures, success_rate, ...)."""
-    return infos.get(agent, {}).get("episode_metrics", {})
+    return module.parallel_env(continuous_actions=True, render_mode=render_mode, **kwargs)
 
 
 class EnvSpec:
@@ -640,48 +589,35 @@ class EnvSpec:
         }
 
 
-def setup_torch(args):
-    """Torch's CPU threads and the device to train on (the CPU unless --cuda finds a GPU)."""
+def setup(args, eval_env):
+    """Torch's threads and device; Python's, numpy's and torch's RNG from --seed, the evaluation env from --seed +
+    EVAL_SEED_OFFSET, its own stream (docs/reading.md section 5). The training env is seeded by its first reset."""
     torch.set_num_threads(args.threads)
     if args.cuda and not torch.cuda.is_available():
-        print("notice: --cuda asked for but no GPU is available; running on the CPU")
-    return torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-
-
-def seed_everything(args, eval_env):
-    """Python's, numpy's and torch's RNG from --seed; the evaluation env from --seed + EVAL_SEED_OFFSET, its own
-    stream (docs/reading.md section 5). The training env is seeded by its first reset."""
+        say("notice: --cuda asked for but no GPU is available; running on the CPU")
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
     eval_env.reset(seed=args.seed + EVAL_SEED_OFFSET)
+    return torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
 
-def free_memory(device):
-    """Bytes available for new allocations on `device` (None where it cannot be told)."""
-    if device.type == "cuda":
-        return torch.cuda.mem_get_info(device)[0]
-    try:
-        with open("/proc/meminfo") as f:
-            return next(int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:"))
-    except (OSError, StopIteration, ValueError):
-        return None
-
-
-def check_buffer_memory(capacity: int, device_bytes_per_slot: int, host_bytes_per_slot: int, device):
-    """A one-line error naming --buffer-size when the replay buffer would not fit in memory."""
-    cpu, device = torch.device("cpu"), torch.device(device)
-    needs = [(capacity * device_bytes_per_slot, device), (capacity * host_bytes_per_slot, cpu)]
-    if device.type == "cpu":
-        needs = [(capacity * (device_bytes_per_slot + host_bytes_per_slot), cpu)]
-    for nbytes, on in needs:
-        free = free_memory(on)
-        if free is not None and nbytes > free:
-            sys.exit(
-                f"error: --buffer-size {capacity} needs {nbytes / 2**30:.1f} GiB for the replay buffer on the "
-                f"{on.type}, but {free / 2**30:.1f} GiB are free"
-            )
+def check_buffer_memory(capacity: int, device_bytes: int, host_bytes: int, device):
+    """A one-line error naming --buffer-size when the replay buffer (bytes per slot) would not fit in memory."""
+    device = torch.device(device)
+    cuda = device.type == "cuda"
+    for on, nbytes in [("cpu", capacity * (host_bytes + (0 if cuda else device_bytes)))] + cuda * [
+        ("cuda", capacity * device_bytes)
+    ]:
+        try:
+            with open("/proc/meminfo") as f:  # MemAvailable, or the GPU's free memory
+                free = next(int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:"))
+            free = torch.cuda.mem_get_info(device)[0] if on == "cuda" else free
+        except (OSError, StopIteration):  # not Linux: not checked
+            continue
+        if nbytes > free:
+            fail("buffer_size", f"{capacity} needs {nbytes / 2**30:.1f} GiB on the {on}, {free / 2**30:.1f} are free")
 
 
 class NonFiniteLoss(Exception):
@@ -698,9 +634,7 @@ def paper_return(env_id: str, team_return: float, n_agents: int, steps: int = MA
     """The paper's (old OpenAI MPE) return scale, docs/reading.md section 4; None where it is not defined."""
     if env_id == "simple_spread_v3":
         return 2.0 * team_return - n_agents * steps  # mpe2 reward = 0.5 global + 0.5 local; -1 self-collision
-    if env_id == "simple_speaker_listener_v4":
-        return team_return
-    return None
+    return team_return if env_id == "simple_speaker_listener_v4" else None
 
 
 def evaluate(actor, spec: EnvSpec, env, env_id: str, episodes: int, device, frames=None, record=0) -> dict:
@@ -708,43 +642,21 @@ def evaluate(actor, spec: EnvSpec, env, env_id: str, episodes: int, device, fram
     with a `frames` list, the first `record` episodes are rendered into it (env made with rgb_array)."""
     team, per_agent, metrics = [], [], []
     for episode in range(episodes):
-        obs, _ = env.reset()
-        ret = np.zeros(spec.n)
-        steps = 0
-        recording = frames is not None and episode < record
+        (obs, _), ret, steps, film = env.reset(), np.zeros(spec.n), 0, frames is not None and episode < record
         while env.agents:
-            if recording:
-                frames.append(env.render())
+            frames.append(env.render()) if film else None
             with torch.no_grad():
                 actions = actor(torch.from_numpy(spec.obs_array(obs)).to(device).unsqueeze(1)).squeeze(1)
             obs, rew, _, _, infos = env.step(spec.env_actions(actions.cpu().numpy()))
-            ret += [rew[a] for a in spec.agents]
-            steps += 1
-        if recording:
-            frames.append(env.render())  # the state after the last step: the arrival, capture or crash
-        team.append(ret.sum())
-        per_agent.append(ret)
-        metrics.append(episode_metrics(infos, spec.agents[0]))
+            ret, steps = ret + [rew[a] for a in spec.agents], steps + 1
+        frames.append(env.render()) if film else None  # the state after the last step: the arrival, capture or crash
+        team, per_agent = team + [ret.sum()], per_agent + [ret]
+        metrics.append(infos.get(spec.agents[0], {}).get("episode_metrics", {}))  # the env's own, e.g. success_rate
     result = {"team_return": float(np.mean(team))}
-    paper = [paper_return(env_id, t, spec.n, steps) for t in team]
-    if paper[0] is not None:
-        result["paper_return"] = float(np.mean(paper))
-    for i, a in enumerate(spec.agents):
-        result[f"agent_{a}_return"] = float(np.mean([r[i] for r in per_agent]))
-    for key in metrics[0]:  # e.g. success_rate: the mean over the episodes of the env's own metric
-        result[key] = float(np.mean([m[key] for m in metrics]))
-    return result
-
-
-def evaluate_saved(args, spec: EnvSpec, eval_env, device):
-    """--eval-only: the actors of --load, --eval-episodes episodes, printed (and a GIF of all with --capture-video)."""
-    actor = load_actor(args.load, spec, args.env_id, device)
-    frames = [] if args.capture_video else None
-    result = evaluate(actor, spec, eval_env, args.env_id, args.eval_episodes, device, frames, args.eval_episodes)
-    print(f"{args.eval_episodes} episodes of {args.load}: " + ", ".join(f"{k}={v:.3f}" for k, v in result.items()))
-    if frames:
-        gif = os.path.join(os.path.dirname(os.path.abspath(args.load)), "videos", "eval.gif")
-        write_gif(gif, frames, eval_env.metadata)
+    if paper_return(env_id, team[0], spec.n, steps) is not None:
+        result["paper_return"] = float(np.mean([paper_return(env_id, t, spec.n, steps) for t in team]))
+    result |= {f"agent_{a}_return": float(np.mean([r[i] for r in per_agent])) for i, a in enumerate(spec.agents)}
+    return result | {key: float(np.mean([m[key] for m in metrics])) for key in metrics[0]}
 
 
 def write_gif(path: str, frames, metadata: dict):
@@ -753,478 +665,277 @@ def write_gif(path: str, frames, metadata: dict):
 
     os.makedirs(os.path.dirname(path), exist_ok=True)
     images = [Image.fromarray(f) for f in frames]
-    frame_ms = 1000 / metadata.get("render_fps", 10)
-    images[0].save(path, save_all=True, append_images=images[1:], duration=frame_ms, loop=0)
-    print(f"video written to {path}")
+    images[0].save(path, save_all=True, append_images=images[1:], duration=1000 / metadata.get("render_fps", 10))
+    say(f"video written to {path}")
 
 
-class EvalLog:
-    """`runs/<run_name>/eval.csv`, one row per evaluation, flushed (docs/reading.md section 5); `keep_until`: on
-    resume, rows written after the checkpoint's step are dropped first."""
-
-    def __init__(self, path: str, keep_until: int = None):
-        self.path, self.file, self.writer = path, None, None
-        self.newline = "\r\n"  # the csv module's line ending; a resumed file keeps its own
-        if keep_until is not None and os.path.exists(path):
-            self.keep_rows_until(keep_until)
-
-    def keep_rows_until(self, step: int):
-        """Keep the header and every whole, well-formed row up to `step`; a crash mid-write or a damaged
-        line is dropped with a notice, a file without its header is refused with a one-line error."""
-        with open(self.path, "rb") as f:
-            lines = f.read().decode("utf-8", errors="replace").splitlines(keepends=True)
-        if not lines or not lines[0].startswith("global_step,"):
-            sys.exit(f"error: --resume: {self.path} does not start with its header; move it away to resume without it")
-        self.newline = "\r\n" if lines[0].endswith("\r\n") else "\n"
-        width = lines[0].count(",") + 1
-        kept, damaged = [lines[0]], 0
-        for line in lines[1:]:
-            row = parse_eval_row(line, width)
-            if row is None:
-                damaged += bool(line.strip())
-            elif row[0] <= step:
-                kept.append(line.rstrip("\r\n") + self.newline)
-        if damaged:
-            print(f"notice: dropped {damaged} damaged line(s) of {self.path}")
-        with open(self.path + ".tmp", "w", newline="") as f:
-            f.writelines(kept)
-        os.replace(self.path + ".tmp", self.path)
-
-    def write(self, global_step: int, result: dict):
-        if self.writer is None:
-            self.file = open(self.path, "a+", newline="")
-            self.file.seek(0)
-            header = self.file.readline().rstrip("\r\n")
-            fields = header.split(",") if header else ["global_step"] + list(result)  # a resumed file keeps its columns
-            self.writer = csv.DictWriter(
-                self.file, fieldnames=fields, lineterminator=self.newline, restval="", extrasaction="ignore"
-            )
-            if not header:
-                self.writer.writeheader()
-        self.writer.writerow({"global_step": global_step, **result})
-        self.file.flush()
-
-    def relog(self, writer, step: int):
-        """The eval/ scalars of `step` from the file, into TensorBoard again (after purge_step dropped them)."""
-        if os.path.exists(self.path):
-            with open(self.path, newline="") as f:
-                for row in csv.DictReader(f):
-                    for key, value in row.items():
-                        if row["global_step"] == str(step) and key != "global_step" and value != "":
-                            writer.add_scalar(f"eval/{key}", float(value), step)
-
-    def close(self):
-        if self.file is not None:
-            self.file.close()
+def log_episode(writer, step: int, ep_return: float, infos: dict, spec: EnvSpec):
+    writer.add_scalar("charts/episodic_return", ep_return, step)
+    for key, value in infos.get(spec.agents[0], {}).get("episode_metrics", {}).items():  # e.g. success_rate
+        writer.add_scalar(f"charts/{key}", value, step)
 
 
-def parse_eval_row(line: str, width: int):
-    """A complete eval.csv row (ends with a newline, `width` fields, an integer step, numbers) or None."""
-    fields = line.rstrip("\r\n").split(",")
-    if not line.endswith("\n") or len(fields) != width or not fields[0].isdigit():
-        return None
-    try:
-        return [int(fields[0])] + [float(v) for v in fields[1:] if v != ""]
-    except ValueError:
-        return None
+def log_eval(args, writer, run_dir, step, actor, spec, eval_env, device, clock):
+    """Evaluate (the last one filmed with --capture-video), into TensorBoard, eval.csv and a progress line."""
+    frames = [] if args.capture_video and step == args.total_timesteps else None
+    result = evaluate(actor, spec, eval_env, args.env_id, args.eval_episodes, device, frames, 1)
+    if frames:
+        write_gif(f"{run_dir}/videos/step{step}.gif", frames, eval_env.metadata)
+    new = not os.path.exists(f"{run_dir}/eval.csv")
+    with open(f"{run_dir}/eval.csv", "a") as f:  # the header first in a new file
+        f.write((",".join(["global_step", *result]) + "\n") * new + ",".join(map(str, [step, *result.values()])) + "\n")
+    for key, value in result.items():
+        writer.add_scalar(f"eval/{key}", value, step)
+    sps = int(step / (time.time() - clock["start"]))
+    writer.add_scalar("charts/SPS", sps, step)
+    learn_step, learn_time = clock["learn_step"] or (step, 0)  # the ETA at the speed while learning
+    eta = f"{(args.total_timesteps - step) * (time.time() - learn_time) / (step - learn_step) / 60:.1f}min"
+    paper = f" paper_return={result['paper_return']:.2f}" if "paper_return" in result else ""
+    say(f"step={step} team_return={result['team_return']:.2f}{paper} SPS={sps} ETA={eta if step > learn_step else '?'}")
 
 
-# --- The run: its folder, TensorBoard, eval.csv, timing, checkpoints and errors ---
-class Run:
-    """A run's folder, TensorBoard, eval.csv, timing, checkpoints (with main's `loop_state()`) and Ctrl-C.
+def done_text(args, clock) -> str:
+    elapsed, (learn_step, learn_time) = time.time() - clock["start"], clock["learn_step"] or (0, None)
+    learning = f"{(args.total_timesteps - learn_step) / (time.time() - learn_time):.1f}" if learn_time else "n/a"
+    sps = f"SPS={args.total_timesteps / elapsed:.1f}, SPS while learning={learning}"
+    return f"done: {args.total_timesteps} steps in {elapsed:.1f}s, {sps}"
 
-    `steps` yields the env steps, and after each writes the periodic checkpoint and stops if asked (Ctrl-C,
-    SIGTERM); `with run:` turns a non-finite loss, a failed write or a second Ctrl-C into a one-line message,
-    then saves the model (--save-model) and closes every file and env.
-    """
 
-    def __init__(self, args, spec: EnvSpec, env, eval_env, device, learner, rb, mechanisms: dict, ckpt, loop_state):
-        self.args, self.spec, self.env, self.eval_env, self.device = args, spec, env, eval_env, device
-        self.learner, self.actor, self.rb, self.mechanisms = learner, learner.actor, rb, mechanisms
-        self.loop_state = loop_state
-        if ckpt:
-            self.dir = os.path.dirname(os.path.abspath(args.resume))
-        else:  # never an existing folder: two runs never mix their files
-            self.dir = new_run_dir(f"runs/{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}")
-        self.writer = SummaryWriter(self.dir, purge_step=ckpt["global_step"] if ckpt else None)
-        if not ckpt:
-            table = "\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])
-            self.writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
-        self.eval_log = EvalLog(f"{self.dir}/eval.csv", keep_until=ckpt["global_step"] if ckpt else None)
-        if ckpt:  # purge_step dropped the checkpoint's own evaluation from TensorBoard: write it again
-            self.eval_log.relog(self.writer, ckpt["global_step"])
-        self.ckpt_path = f"{self.dir}/checkpoint.pt"
-        self.stop = StopFlag()
-        self.start_time = time.time() - (ckpt["elapsed"] if ckpt else 0.0)
-        self.learn_start = self.learn_start_step = None  # when and at which step this process started learning
-        self.timed_updates = 0  # training steps of this process, for its SPS while learning
-        self.step, self.stopped = 0, False
+def evaluate_saved(args, spec: EnvSpec, eval_env, device):
+    """--eval-only: the actors of --load, --eval-episodes episodes, printed (and a GIF of all with --capture-video)."""
+    actor, frames = load_actor(args.load, spec, args.env_id, device), [] if args.capture_video else None
+    result = evaluate(actor, spec, eval_env, args.env_id, args.eval_episodes, device, frames, args.eval_episodes)
+    say(f"{args.eval_episodes} episodes of {args.load}: " + ", ".join(f"{k}={v:.3f}" for k, v in result.items()))
+    if frames:
+        write_gif(f"{os.path.dirname(os.path.abspath(args.load))}/videos/eval.gif", frames, eval_env.metadata)
 
-    def steps(self, start: int):
-        """The env steps start, ..., total - 1; after each, the periodic checkpoint and a stop if asked."""
-        args = self.args
-        self.step = start
-        for step in range(start, args.total_timesteps):
-            self.step = step
-            yield step
-            if args.checkpoint_every and (step + 1) % args.checkpoint_every == 0:
-                self.write_checkpoint(step + 1)
-            if self.stop.requested:
-                path = self.write_checkpoint(step + 1)
-                self.stop.shutting_down()  # from here on a Ctrl-C cannot interrupt the way out
-                print(f"stopped at step {step + 1}; checkpoint: {path} (continue with --resume)", flush=True)
-                self.stopped = True
-                return
-        if args.checkpoint_every and args.total_timesteps % args.checkpoint_every:
-            self.write_checkpoint(args.total_timesteps)  # the last step too, so --resume can extend the run
-        self.step = args.total_timesteps
-        elapsed = time.time() - self.start_time
-        learning = self.timed_updates / (time.time() - self.learn_start) if self.learn_start else None
-        learn_sps = "n/a" if learning is None else f"{learning:.1f}"  # n/a: no training step in this process
-        print(
-            f"done: {self.step} steps in {elapsed:.1f}s, SPS={self.step / elapsed:.1f}, SPS while learning={learn_sps}"
-        )
 
-    def learning(self, step: int):
-        """Called at every training step: the clock of the SPS while learning."""
-        if self.learn_start is None:
-            self.learn_start, self.learn_start_step = time.time(), step
-        self.timed_updates += 1
-
-    def log_episode(self, step: int, ep_return: float, metrics: dict):
-        self.writer.add_scalar("charts/episodic_return", ep_return, step)
-        for key, value in metrics.items():  # e.g. captures, success_rate
-            self.writer.add_scalar(f"charts/{key}", value, step)
-
-    def evaluate(self, step: int):
-        """The noiseless actors after `step` env steps: TensorBoard, eval.csv, a progress line, the last one's GIF."""
-        args, last = self.args, step == self.args.total_timesteps
-        frames = [] if args.capture_video and last else None
-        result = evaluate(self.actor, self.spec, self.eval_env, args.env_id, args.eval_episodes, self.device, frames, 1)
-        if frames:
-            write_gif(f"{self.dir}/videos/step{step}.gif", frames, self.eval_env.metadata)
-        for k, v in result.items():
-            self.writer.add_scalar(f"eval/{k}", v, step)
-        self.eval_log.write(step, result)
-        sps = int(step / (time.time() - self.start_time))
-        self.writer.add_scalar("charts/SPS", sps, step)
-        rate = (step - self.learn_start_step) / (time.time() - self.learn_start) if self.learn_start else sps
-        eta = (args.total_timesteps - step) / max(rate, 1e-9)  # at the speed while learning
-        paper = f" paper_return={result['paper_return']:.2f}" if "paper_return" in result else ""
-        print(f"step={step} team_return={result['team_return']:.2f}{paper} SPS={sps} ETA={eta / 60:.1f}min", flush=True)
-
-    def write_checkpoint(self, next_step: int) -> str:
-        """Everything an exact --resume needs (the replay buffer's data only with --checkpoint-buffer)."""
-        state = model_record(self.actor, self.spec, self.args)
-        state |= {"learner": learner_state(self.learner), "buffer": self.rb.state_dict(self.args.checkpoint_buffer)}
-        state |= {"env": env_state(self.env), "eval_env": env_state(self.eval_env), "rng": rng_state()}
-        state |= {name: mechanism.state_dict() if mechanism else None for name, mechanism in self.mechanisms.items()}
-        state |= {"global_step": next_step, **self.loop_state(), "elapsed": time.time() - self.start_time}
-        save_checkpoint(self.ckpt_path, state)
-        return self.ckpt_path
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, kind, error, traceback):
-        message = None
+# --- The run's folder, saved models, checkpoints and resume ---
+def open_run(args, ckpt):
+    """The run's folder (a new one, never reused; on --resume the checkpoint's) and its TensorBoard writer."""
+    if ckpt:  # TensorBoard drops what the stopped run logged from the checkpoint's step on; eval.csv too
+        run_dir = os.path.dirname(os.path.abspath(args.resume))
+        writer = SummaryWriter(run_dir, purge_step=ckpt["global_step"])
+        return run_dir, keep_eval_rows(f"{run_dir}/eval.csv", ckpt["global_step"], writer)
+    base = run_dir = f"runs/{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    for k in range(2, 10**6):  # two runs started in the same second get their own folders
         try:
-            if isinstance(error, NonFiniteLoss):
-                message = (
-                    f"error: non-finite {error} at step {self.step}; training stopped. "
-                    f"Checkpoint of the last finite state: {self.write_checkpoint(self.step + 1)}"
-                )
-            elif isinstance(error, WriteError):
-                message = f"error: {error}"
-            elif isinstance(error, OSError):  # eval.csv, a GIF, ...: say what failed and where
-                message = f"error: writing into {self.dir} failed at step {self.step}: {error}"
-            elif isinstance(error, KeyboardInterrupt):
-                print(f"aborted at step {self.step}; logs flushed, no checkpoint")
-                self.stopped = True
-        finally:
-            self.close()
-        if message:
-            sys.exit(message)
-        if self.stopped:
-            sys.exit(EXIT_STOPPED)  # not finished: a sweep must not count it as done
-        return False
-
-    def close(self):
-        self.stop.shutting_down()
-        if self.args.save_model:
-            model_path = f"{self.dir}/{self.args.exp_name}.cleanrl_model"
-            try:
-                torch.save(model_record(self.actor, self.spec, self.args), model_path)
-                print(f"model saved to {model_path}")
-            except (OSError, RuntimeError) as e:
-                print(f"error: could not save the model to {model_path}: {e}", file=sys.stderr)
-        self.eval_log.close()
-        self.writer.close()
-        self.env.close()
-        self.eval_env.close()
+            os.makedirs(run_dir)
+            break
+        except FileExistsError:
+            run_dir = f"{base}_{k}"
+        except OSError as e:
+            sys.exit(f"error: cannot make the run folder {os.path.abspath(run_dir)}: {e.strerror}")
+    writer = SummaryWriter(run_dir)
+    writer.add_text(
+        "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+    )
+    return run_dir, writer
 
 
-# --- Saved models, checkpoints and resume ---
+def keep_eval_rows(path: str, step: int, writer):
+    """On resume: eval.csv's header and its whole rows up to `step` (damaged ones dropped, with a notice); that
+    step's evaluation goes into TensorBoard again (the purge dropped it)."""
+    with open(path, "a+", errors="replace") as f:
+        f.seek(0)
+        header, *lines = f.read().split("\n")
+    if not header.startswith("global_step,"):
+        sys.exit(f"error: --resume: {path} does not start with its header; move it away to resume without it")
+    rows = [r.split(",") for r in lines[:-1] if re.fullmatch(r"[0-9]+(,[-+0-9.einfa]*)+", r.strip())]  # whole lines
+    rows = [r for r in rows if len(r) == header.count(",") + 1]
+    if len(rows) < sum(bool(line.strip()) for line in lines):
+        say(f"notice: dropped {sum(bool(line.strip()) for line in lines) - len(rows)} damaged line(s) of {path}")
+    with open(path + ".tmp", "w") as f:
+        f.write(
+            "".join(line + "\n" for line in [header.strip()] + [",".join(r).strip() for r in rows if int(r[0]) <= step])
+        )
+    os.replace(path + ".tmp", path)
+    for key, value in (kv for r in rows if int(r[0]) == step for kv in zip(header.split(",")[1:], r[1:])):
+        writer.add_scalar(f"eval/{key}", float(value), step) if value else None
+    return writer
+
+
 def model_record(actor, spec: EnvSpec, args) -> dict:
     """What evaluating the actors needs: their weights and the task they fit (checkpoints start with it too)."""
-    record = {"script": os.path.basename(__file__), "env_id": args.env_id, "agents": spec.agents}
-    record |= {"obs_dims": spec.obs_dims, "act_dims": spec.act_dims}
-    return record | {"actor": actor.state_dict(), "args": vars(args)}
+    record = {"script": os.path.basename(__file__), "env_id": args.env_id, "agents": spec.agents, "args": vars(args)}
+    return record | {"obs_dims": spec.obs_dims, "act_dims": spec.act_dims, "actor": actor.state_dict()}
 
 
-def read_saved(path: str, flag: str) -> dict:
-    """A model or checkpoint file of these scripts; exits with a one-line message otherwise."""
+def read_saved(path: str, flag: str, spec=None, env_id=None) -> dict:
+    """A model or checkpoint file of these scripts (with `spec`: of that task), or a one-line error."""
     try:
         data = torch.load(path, map_location="cpu", weights_only=False)
         assert isinstance(data, dict) and "actor" in data and "env_id" in data
-        return data
     except Exception as e:
         sys.exit(f"error: --{flag} {path}: not a model or checkpoint file of these scripts ({type(e).__name__})")
-
-
-def check_task(data: dict, path: str, flag: str, spec: EnvSpec, env_id: str):
-    if data["env_id"] != env_id:
+    if spec and data["env_id"] != env_id:
         sys.exit(f"error: --{flag} {path} was written for --env-id {data['env_id']}, not {env_id}")
-    if data["agents"] != spec.agents or data["obs_dims"] != spec.obs_dims or data["act_dims"] != spec.act_dims:
-        sys.exit(
-            f"error: --{flag} {path}: its agents/shapes {data['agents']} {data['obs_dims']} {data['act_dims']} "
-            f"do not match {env_id}'s {spec.agents} {spec.obs_dims} {spec.act_dims}"
-        )
+    if spec and (data["agents"], data["obs_dims"], data["act_dims"]) != (spec.agents, spec.obs_dims, spec.act_dims):
+        shapes = [(d["agents"], d["obs_dims"], d["act_dims"]) for d in (data, vars(spec))]
+        sys.exit(f"error: --{flag} {path}: its agents and shapes {shapes[0]} do not match {env_id}'s {shapes[1]}")
+    return data
 
 
 def load_actor(path: str, spec: EnvSpec, env_id: str, device):
     """Actors of a `--save-model` file or a checkpoint, checked against the task."""
-    data = read_saved(path, "load")
-    check_task(data, path, "load", spec, env_id)
     actor = BatchedMLP(spec.n, spec.obs_dims, spec.act_dims, tanh_out=True).to(device)
-    actor.load_state_dict(data["actor"])
+    actor.load_state_dict(read_saved(path, "load", spec, env_id)["actor"])
     return actor
 
 
-def load_actors_into(learner, args, spec: EnvSpec, device):
-    """--load: start from saved actors (and target actors equal to them)."""
-    learner.actor.load_state_dict(load_actor(args.load, spec, args.env_id, device).state_dict())
-    learner.target_actor.load_state_dict(learner.actor.state_dict())
+def resume_args(args):
+    """--resume CKPT: (the flags its run was started with, the checkpoint), else (args, None). --threads, --cuda and
+    a larger --total-timesteps may change (no schedule depends on the total); other flags given are ignored."""
+    if not args.resume:
+        return args, None
+    ckpt, script = read_saved(args.resume, "resume"), os.path.basename(__file__)
+    if "learner" not in ckpt:
+        fail("resume", f"{args.resume} is a saved model, not a checkpoint (use --load to evaluate it)")
+    if ckpt["script"] != script:
+        fail("resume", f"{args.resume} was written by {ckpt['script']}, not {script}")
+    given = [t[2:].split("=")[0].replace("-", "_").removeprefix("no_") for t in sys.argv[1:] if t.startswith("--")]
+    own = ["resume", "threads", "cuda"] + ["total_timesteps"] * ("total_timesteps" in given)
+    if "env_id" in given and args.env_id != ckpt["env_id"]:
+        fail("resume", f"{args.resume} was written for --env-id {ckpt['env_id']}, not {args.env_id}")
+    ignored = [
+        f"--{k.replace('_', '-')}" for k in dict.fromkeys(given) if k not in own + ["env_id"] and k in vars(args)
+    ]
+    if ignored:
+        say(f"notice: --resume takes the run's flags from its checkpoint; ignored: {' '.join(ignored)}")
+    args = Args(**{**ckpt["args"], **{k: getattr(args, k) for k in own}})
+    if args.total_timesteps < ckpt["global_step"]:
+        fail("total_timesteps", f"{args.total_timesteps} is below the checkpoint's step {ckpt['global_step']}")
+    return args, ckpt
 
 
 RENDER_KEYS = ("screen", "game_font", "viewer", "renderOn")  # pygame objects: rebuilt, never saved
 
 
-def env_state(env) -> bytes:
-    """Everything an mpe2 env holds between steps (world, step count, its RNG, agent lists), pickled."""
-    raw = {k: v for k, v in env.unwrapped.__dict__.items() if k not in RENDER_KEYS}
-    return pickle.dumps((raw, list(env.agents)))
-
-
-def set_env_state(env, state: bytes):
-    raw, agents = pickle.loads(state)
-    env.unwrapped.__dict__.update(raw)
-    env.agents = agents
-
-
-def rng_state() -> dict:
+def run_state(args, spec, learner, rb, envs, mechanisms: dict) -> dict:
+    """A checkpoint's state: networks and optimisers, the buffer (its data with --checkpoint-buffer), each env's
+    attributes (mpe2: the world, step count and RNG), every RNG, the mechanisms'."""
+    parts = {k: v.state_dict() for k, v in vars(learner).items() if isinstance(v, (nn.Module, torch.optim.Optimizer))}
+    state = model_record(learner.actor, spec, args) | {
+        "learner": parts,
+        "buffer": rb.state_dict(args.checkpoint_buffer),
+    }
+    envs = [({k: v for k, v in e.unwrapped.__dict__.items() if k not in RENDER_KEYS}, e.agents) for e in envs]
     cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None
-    return {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(), "cuda": cuda}
+    state |= {
+        "envs": pickle.dumps(envs),
+        "rng": (random.getstate(), np.random.get_state(), torch.get_rng_state(), cuda),
+    }
+    return state | {name: m.state_dict() if m else None for name, m in mechanisms.items()}
 
 
-def set_rng_state(state: dict):
-    random.setstate(state["python"])
-    np.random.set_state(state["numpy"])
-    torch.set_rng_state(state["torch"])
-    if state["cuda"] is not None and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def learner_state(learner) -> dict:
-    """State dicts of every network and optimiser the learner holds."""
-    parts = {k: v for k, v in vars(learner).items() if isinstance(v, (nn.Module, torch.optim.Optimizer))}
-    return {k: v.state_dict() for k, v in parts.items()}
-
-
-def load_learner_state(learner, state: dict):
-    for k, v in state.items():
-        getattr(learner, k).load_state_dict(v)
+def restore(ckpt: dict, learner, rb, envs, mechanisms: dict):
+    """Everything `run_state` saved, back in place."""
+    try:
+        for key, value in ckpt["learner"].items():
+            getattr(learner, key).load_state_dict(value)
+    except (RuntimeError, KeyError, ValueError, AttributeError) as e:
+        fail("resume", f"{ckpt['args']['resume']}: its networks do not fit this task ({type(e).__name__})")
+    rb.load_state_dict(ckpt["buffer"])
+    rb.draws = ckpt["train_step"]  # one batch per training step
+    for env, (raw, agents) in zip(envs, pickle.loads(ckpt["envs"])):
+        env.unwrapped.__dict__.update(raw)
+        env.agents = agents
+    python, numpy, torch_cpu, cuda = ckpt["rng"]
+    random.setstate(python), np.random.set_state(numpy), torch.set_rng_state(torch_cpu)
+    if cuda is not None and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(cuda)
+    for name, mechanism in mechanisms.items():
+        mechanism.load_state_dict(ckpt[name]) if mechanism else None
+    empty = "" if "storage" in ckpt["buffer"] else " with an empty replay buffer (not an exact resume)"
+    say(f"resuming {os.path.dirname(os.path.abspath(ckpt['args']['resume']))} at step {ckpt['global_step']}{empty}")
 
 
 def save_checkpoint(path: str, state: dict):
-    """Atomic: a temp file renamed over `path` (Ctrl-C/SIGTERM wait for the rename); a failed write removes its
-    temp file, keeps the previous checkpoint and raises WriteError saying what failed."""
-    with signals_deferred():
-        try:
-            torch.save(state, path + ".tmp")
-            os.replace(path + ".tmp", path)
-        except (OSError, RuntimeError) as e:  # torch.save reports a full disk as RuntimeError
-            if os.path.exists(path + ".tmp"):
-                os.remove(path + ".tmp")
-            kept = " (the previous checkpoint is kept)" if os.path.exists(path) else ""
-            raise WriteError(
-                f"could not write the checkpoint {path}: {e} (disk full or folder not writable?){kept}"
-            ) from None
-
-
-def new_run_dir(base: str) -> str:
-    """A new run's folder, created exclusively: never one that exists (a clash gets `_2`, `_3`, ...)."""
-    os.makedirs(os.path.dirname(base) or ".", exist_ok=True)
-    path, k = base, 1
-    while True:
-        try:
-            os.makedirs(path)
-            return path
-        except FileExistsError:  # same task, name and seed started in the same second
-            k += 1
-            path = f"{base}_{k}"
-
-
-def read_checkpoint(path: str, spec: EnvSpec, env_id: str) -> dict:
-    """A checkpoint of this script and task, or a one-line error."""
-    data = read_saved(path, "resume")
-    script = os.path.basename(__file__)
-    if "learner" not in data:
-        sys.exit(f"error: --resume {path} is a saved model, not a checkpoint (use --load to evaluate it)")
-    if data["script"] != script:
-        sys.exit(f"error: --resume {path} was written by {data['script']}, not {script}")
-    check_task(data, path, "resume", spec, env_id)
-    return data
-
-
-# what --resume takes from the command line; every other flag comes from the checkpoint
-RESUME_OWN_FLAGS = ("resume", "threads", "cuda", "total_timesteps", "env_id")
-
-
-def given_flags(argv) -> list:
-    """The Args fields a command line names (`--no-x` names `x`), in order."""
-    fields, names = Args.__dataclass_fields__, []
-    for token in argv:
-        if token.startswith("--"):
-            name = token[2:].split("=")[0].replace("-", "_")
-            name = name[3:] if name.startswith("no_") and name[3:] in fields else name
-            if name in fields and name not in names:
-                names.append(name)
-    return names
-
-
-def resume(args, spec: EnvSpec):
-    """--resume: (the flags the run was started with, its checkpoint), else (args, None). --threads, --cuda and a
-    larger --total-timesteps may change: nothing in the schedule depends on the total (the noise decay has its
-    own length, HSP and DDU count training steps); other flags given are ignored, with a notice."""
-    if not args.resume:
-        return args, None
-    ckpt = read_checkpoint(args.resume, spec, args.env_id)
-    given = given_flags(sys.argv[1:])
-    own = {k: getattr(args, k) for k in ("resume", "threads", "cuda")}
-    if "total_timesteps" in given:
-        own["total_timesteps"] = args.total_timesteps
-    ignored = [f"--{k.replace('_', '-')}" for k in given if k not in RESUME_OWN_FLAGS]
-    args = Args(**{**ckpt["args"], **own})
-    if ignored:
-        print(f"notice: --resume takes the run's flags from its checkpoint; ignored: {' '.join(ignored)}")
-    if args.total_timesteps < ckpt["global_step"]:
-        sys.exit(
-            f"error: --total-timesteps {args.total_timesteps} is below the checkpoint's step {ckpt['global_step']}"
-        )
-    return args, ckpt
-
-
-def restore(ckpt: dict, args, learner, rb, env, eval_env, mechanisms: dict):
-    """Networks, optimisers, buffer, envs, RNGs and mechanisms as the checkpoint left them; returns the loop's
-    state (global step, training steps, the episode's return so far, its observation)."""
+    """Written to a temp file, then renamed: a failed or interrupted write leaves the previous checkpoint whole."""
     try:
-        load_learner_state(learner, ckpt["learner"])
-    except (RuntimeError, KeyError, ValueError) as e:
-        sys.exit(f"error: --resume {args.resume}: its networks do not fit this task ({type(e).__name__})")
-    rb.load_state_dict(ckpt["buffer"])
-    rb.draws = ckpt["train_step"]  # one batch per training step
-    set_env_state(env, ckpt["env"])
-    set_env_state(eval_env, ckpt["eval_env"])
-    set_rng_state(ckpt["rng"])
-    for name, mechanism in mechanisms.items():
-        if mechanism:
-            mechanism.load_state_dict(ckpt[name])
-    empty = "" if "storage" in ckpt["buffer"] else " with an empty replay buffer"
-    print(f"resuming {os.path.dirname(os.path.abspath(args.resume))} at step {ckpt['global_step']}{empty}")
-    return ckpt["global_step"], ckpt["train_step"], ckpt["ep_return"], ckpt["obs"]
+        torch.save(state, path + ".tmp")
+        os.replace(path + ".tmp", path)
+    except (OSError, RuntimeError) as e:  # torch.save reports a full disk as RuntimeError
+        kept = " (the previous checkpoint is kept)" if os.path.exists(path) else ""
+        sys.exit(f"error: could not write the checkpoint {path}: {e} (disk full or folder not writable?){kept}")
+    finally:
+        if os.path.exists(path + ".tmp"):
+            os.remove(path + ".tmp")
 
 
-# --- Signals, exit statuses and stdout ---
-EXIT_STOPPED = 75  # exit status of a run stopped early (Ctrl-C, SIGTERM) after writing its checkpoint: not finished
-
-
-class WriteError(Exception):
-    """A file of the run could not be written (disk full, read-only folder, ...)."""
+def stop_text(args, run_dir: str) -> str:
+    if args.checkpoint_buffer:
+        return f"checkpoint with the replay buffer: {run_dir}/checkpoint.pt (continue exactly with --resume)"
+    return (
+        f"checkpoint: {run_dir}/checkpoint.pt, without the replay buffer: --resume refills it, so it is not "
+        "an exact resume (--checkpoint-buffer includes it)"
+    )
 
 
 class StopFlag:
-    """Ctrl-C or SIGTERM asks the loop to stop after the current step (a second Ctrl-C aborts at once)."""
+    """Ctrl-C or SIGTERM: `requested` is set and the loop stops after this step with a checkpoint; a second one
+    raises KeyboardInterrupt (abort, no checkpoint); `ignore()`: neither interrupts the way out."""
 
     def __init__(self):
-        self.requested = self.aborted = False
-        signal.signal(signal.SIGTERM, self.handler)
-        signal.signal(signal.SIGINT, self.handler)
+        self.requested = False
+        for s in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(s, self.handler)
 
     def handler(self, signum, frame):
-        if self.aborted:  # already on its way out: a third Ctrl-C must not interrupt the shutdown
-            return
         if self.requested:
-            self.aborted = True
             raise KeyboardInterrupt
         self.requested = True
-        print("stopping after this step (Ctrl-C again to abort without a checkpoint)", flush=True)
+        say("stopping after this step (Ctrl-C again to abort without a checkpoint)")
 
-    def shutting_down(self):
-        """After the loop: further Ctrl-C/SIGTERM are ignored while logs and the model are written."""
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-
-@contextlib.contextmanager
-def signals_deferred():
-    """SIGINT/SIGTERM that arrive inside the block are handled after it, by the handlers that were in place."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    pending, handlers = [], {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    for s in handlers:
-        signal.signal(s, lambda signum, frame: pending.append(signum))
-    try:
-        yield
-    finally:
-        for s, handler in handlers.items():
-            signal.signal(s, handler)
-        for signum in pending:
-            if callable(handlers[signum]):
-                handlers[signum](signum, None)  # e.g. StopFlag: a second Ctrl-C aborts now, after the rename
-            elif handlers[signum] == signal.SIG_DFL:
-                os.kill(os.getpid(), signum)
+    def ignore(self):
+        for s in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(s, signal.SIG_IGN)
 
 
-class PipeSafeStdout:
-    """stdout that survives its reader going away (Ctrl-C on `python script.py | tee log` kills tee too):
-    on a broken pipe, output goes to /dev/null from then on and the run still stops cleanly."""
+def end_run(error, args, stop, step, save, run_dir, writer, actor, spec, envs):
+    """After the loop: a one-line message for a non-finite loss (with a checkpoint of the last finite state) or a
+    failed write, or a second Ctrl-C's abort; the model (--save-model); files and envs closed; exit 75 if stopped."""
+    stop.ignore()
+    message = f"error: writing into {run_dir} failed at step {step}: {error}" if isinstance(error, OSError) else None
+    if isinstance(error, NonFiniteLoss):
+        message = f"error: non-finite {error} at step {step}; training stopped. Checkpoint of the last finite state: "
+        message += save(step + 1)
+    if isinstance(error, KeyboardInterrupt):
+        say(f"aborted at step {step}; logs flushed, no checkpoint")
+    if args.save_model:
+        torch.save(model_record(actor, spec, args), f"{run_dir}/{args.exp_name}.cleanrl_model")
+        say(f"model saved to {run_dir}/{args.exp_name}.cleanrl_model")
+    writer.close()
+    [env.close() for env in envs]
+    if isinstance(error, SystemExit):
+        raise error
+    if message or stop.requested or error:
+        sys.exit(message or EXIT_STOPPED)
 
-    def __init__(self, stream):
-        self.stream = stream
 
-    def write(self, text):
-        try:
-            return self.stream.write(text)
-        except BrokenPipeError:
-            self.to_devnull()
-            return len(text)
+# --- This script's flags: their rules and the relations between them ---
+AEP_RULES = {
+    "aep_window": (lambda v: 2 <= v <= 1_000_000, "must be in [2, 1000000]"),
+    "aep_m": NON_NEGATIVE,
+    "aep_eta_up": (lambda v: v >= 1, "must be >= 1"),
+    "aep_eta_down": (lambda v: 0 < v <= 1, "must be in (0, 1]"),
+    "aep_sigma_max": POSITIVE,
+    "aep_sigma_min": POSITIVE,
+}
+RULES = {**COMMON_RULES, **AEP_RULES}  # every numeric flag's allowed values
 
-    def flush(self):
-        try:
-            self.stream.flush()
-        except BrokenPipeError:
-            self.to_devnull()
 
-    def to_devnull(self):
-        devnull = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(devnull, self.stream.fileno())  # the interpreter's final flush then succeeds too
+def prefixed_flags(args, prefix: str) -> dict:
+    """The flags whose names start with `prefix`, without it: `--aep-window` -> window (a mechanism's arguments)."""
+    return {name[len(prefix) :]: value for name, value in vars(args).items() if name.startswith(prefix)}
 
-    def __getattr__(self, name):
-        return getattr(self.stream, name)
+
+def validate(args) -> None:
+    """Every check of the flags, in order; a one-line error naming the flag on the first bad one."""
+    aep = [(args.aep_sigma_min > args.aep_sigma_max, "aep_sigma_min", "must not exceed --aep-sigma-max")]
+    unused = {"aep_": None if args.aep else "without --aep", "exploration_noise": "with --aep" if args.aep else None}
+    check_args(args, RULES, aep, unused)
 
 
 if __name__ == "__main__":
-    sys.stdout = PipeSafeStdout(sys.stdout)
     main(parse_args(sys.argv[1:]))

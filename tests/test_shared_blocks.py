@@ -10,9 +10,10 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPTS = ["maddpg.py", "matd3.py", "matd3_ahd.py"]
 # The pieces that must be shared, and by which scripts (so that renaming one copy cannot hide a difference).
-ALL = """EVAL_SEED_OFFSET COMMON_RULES check_args parse_args make_env EnvSpec BatchedLinear BatchedMLP
-clip_grad_norm_per_agent_ make_adam soft_update_ linear_schedule ReplayBuffer check_buffer_memory evaluate EvalLog
-Run model_record load_actor save_checkpoint resume restore StopFlag signals_deferred PipeSafeStdout""".split()
+ALL = """EVAL_SEED_OFFSET EXIT_STOPPED COMMON_RULES say fail parse_args check_args ENV_IDS make_env EnvSpec setup
+BatchedLinear BatchedMLP clip_grad_norm_per_agent_ make_adam soft_update_ linear_schedule ReplayBuffer check_buffer_memory
+check_finite paper_return evaluate write_gif log_episode log_eval done_text evaluate_saved open_run keep_eval_rows
+model_record read_saved load_actor resume_args run_state restore save_checkpoint stop_text StopFlag end_run""".split()
 EXPECTED = {
     **dict.fromkeys(ALL, SCRIPTS),
     **dict.fromkeys(
