@@ -67,7 +67,7 @@ class Args:
     aep_sigma_max: float = 0.2  # upper bound of sigma, and its initial value
     aep_sigma_min: float = 0.05  # lower bound of sigma
     # Run management
-    exp_name: str = ""  # the name of this experiment (default: maddpg, or maddpg_aep with --aep)
+    exp_name: str = ""  # the name of this experiment; empty: maddpg, or maddpg_aep with --aep
     torch_deterministic: bool = True  # if toggled, `torch.backends.cudnn.deterministic=True`
     save_model: bool = False  # whether to save the actors to `runs/{run_name}/{exp_name}.cleanrl_model`
     capture_video: bool = False  # write a GIF of the final evaluation's first episode (all with `--eval-only`)
@@ -236,7 +236,7 @@ class MADDPG:
         self.target_qf = BatchedMLP(n, [spec.critic_in] * n, [1] * n).to(device)
         self.target_actor.load_state_dict(self.actor.state_dict())
         self.target_qf.load_state_dict(self.qf.state_dict())
-        self.actor_params, self.qf_params = list(self.actor.parameters()), list(self.qf.parameters())
+        self.actor_params, self.qf_params = (list(self.actor.parameters()), list(self.qf.parameters()))
         self.actor_optimizer = make_adam(self.actor_params, args.actor_lr)
         self.qf_optimizer = make_adam(self.qf_params, args.critic_lr)
         self.obs_idx, self.act_idx = spec.obs_idx.to(device), spec.act_idx.to(device)
@@ -251,7 +251,7 @@ class MADDPG:
         """Padded obs [..., n, obs_pad] and actions [..., n, act_pad] -> critic input [..., critic_in]."""
         obs, act = obs.flatten(-2), act.flatten(-2)
         if not self.spec.homogeneous:
-            obs, act = obs.index_select(-1, self.obs_idx), act.index_select(-1, self.act_idx)
+            obs, act = (obs.index_select(-1, self.obs_idx), act.index_select(-1, self.act_idx))
         return torch.cat([obs, act], dim=-1)
 
     @torch.no_grad()
@@ -317,7 +317,7 @@ class AdaptiveExploration:
 
     def __init__(self, n_agents, window, m, eta_up, eta_down, sigma_min, sigma_max, device):
         self.window, self.m = window, m
-        self.eta_up, self.eta_down, self.sigma_min, self.sigma_max = eta_up, eta_down, sigma_min, sigma_max
+        self.eta_up, self.eta_down, self.sigma_min, self.sigma_max = (eta_up, eta_down, sigma_min, sigma_max)
         self.sigma = torch.full((n_agents,), sigma_max, device=device)  # sigma_0 = sigma_max
         self.threshold = torch.full((n_agents,), float("nan"), device=device)
         self.history = torch.zeros(window, n_agents, device=device)
@@ -350,7 +350,7 @@ def aep_threshold(history: torch.Tensor, m: float) -> torch.Tensor:
 
 def aep_sigma(sigma, delta, threshold, eta_up, eta_down, sigma_min, sigma_max):
     """Eq. 7: grow sigma by eta_up (capped at sigma_max) where delta_t > s_t, else shrink by eta_down (floored)."""
-    grown, shrunk = (sigma * eta_up).clamp(max=sigma_max), (sigma * eta_down).clamp(min=sigma_min)
+    grown, shrunk = ((sigma * eta_up).clamp(max=sigma_max), (sigma * eta_down).clamp(min=sigma_min))
     return torch.where(delta > threshold, grown, shrunk)
 
 
@@ -375,7 +375,7 @@ def main(args) -> None:
         learner.target_actor.load_state_dict(learner.actor.state_dict())
     obs_np = spec.obs_array(env.reset(seed=args.seed)[0])
     mechanisms = {"aep": aep}  # what a checkpoint saves besides the learner and the buffer
-    start_step, updates, ep_return = 0, 0, 0.0  # updates: critic updates so far, the paper's t
+    start_step, updates, ep_return = (0, 0, 0.0)  # updates: critic updates so far, the paper's t
     if ckpt:
         read_saved(args.resume, "resume", spec, args.env_id)  # a checkpoint of this task
         restore(ckpt, learner, rb, (env, eval_env), mechanisms)
@@ -390,7 +390,7 @@ def main(args) -> None:
         return f"{run_dir}/checkpoint.pt"
 
     noise_schedule = (args.exploration_noise, args.exploration_noise_final, args.exploration_noise_decay_steps)
-    stop, act_mask, global_step, error = StopFlag(), spec.act_mask.to(device), start_step, None
+    stop, act_mask, global_step, error = (StopFlag(), spec.act_mask.to(device), start_step, None)
     try:
         for global_step in range(start_step, args.total_timesteps):
             # act: the policy plus Gaussian noise (Table 1, step 5); AEP: one std per agent instead of the schedule
@@ -408,7 +408,9 @@ def main(args) -> None:
             ep_return += sum(rew)
             obs_np = next_obs_np
             if not env.agents:
-                log_episode(writer, global_step, ep_return, infos, spec)
+                writer.add_scalar("charts/episodic_return", ep_return, global_step)
+                for key, value in infos[spec.agents[0]].get("episode_metrics", {}).items():  # e.g. success_rate
+                    writer.add_scalar(f"charts/{key}", value, global_step)
                 obs_np, ep_return = spec.obs_array(env.reset()[0]), 0.0
 
             # learn: one critic update per env step; actors and targets every policy_frequency (MADDPG: 1)
@@ -432,15 +434,10 @@ def main(args) -> None:
             if stop.requested or every and ((global_step + 1) % every == 0 or global_step + 1 == args.total_timesteps):
                 save(global_step + 1)
             if stop.requested:
-                stop.ignore()  # the way out (the model, the logs) is not interrupted
-                say(f"stopped at step {global_step + 1}; {stop_text(args, run_dir)}")
                 break
-        else:
-            say(done_text(args, clock))
-    except (NonFiniteLoss, OSError, KeyboardInterrupt) as e:
+    except BaseException as e:  # a non-finite loss, a failed write, a second Ctrl-C, ...: end_run says which
         error = e
-    finally:
-        end_run(error, args, stop, global_step, save, run_dir, writer, learner.actor, spec, (env, eval_env))
+    end_run(error, args, stop, global_step, save, run_dir, writer, learner.actor, spec, (env, eval_env), clock)
 
 
 def log_update(writer, step, qf_loss, td_abs, actor_loss, sigma, aep):
@@ -456,17 +453,18 @@ def log_update(writer, step, qf_loss, td_abs, actor_loss, sigma, aep):
         scalars |= {f"losses/actor_loss_agent{i}": actor_loss[i] for i in range(n)}
     if aep:
         scalars |= {f"aep/noise_std_agent{i}": aep.sigma[i] for i in range(n)}
-        scalars |= {f"aep/threshold_agent{i}": aep.threshold[i] for i in range(n)}
+        if aep.count > aep.window:  # the threshold exists once the window is full
+            scalars |= {f"aep/threshold_agent{i}": aep.threshold[i] for i in range(n)}
     for tag, value in scalars.items():
         writer.add_scalar(tag, float(value), step)
 
 
 # ===== INFRASTRUCTURE =====
-# Plumbing a reader may skip: flag checks, envs and their padded layout, evaluation and its files, checkpoints,
+# Plumbing a reader may skip: flag checks, envs and their padded layout, evaluation and its files, checkpoints and
 # resume, Ctrl-C. The three scripts carry the same copy of it (tests/test_shared_blocks.py keeps them equal).
 EVAL_SEED_OFFSET = 100_000  # the evaluation env's seed is --seed + this: its own stream
 EXIT_STOPPED = 75  # exit status of a run stopped early (Ctrl-C, SIGTERM) after writing its checkpoint
-POSITIVE, NON_NEGATIVE = (lambda v: v > 0, "must be positive"), (lambda v: v >= 0, "must be >= 0")
+POSITIVE, NON_NEGATIVE = ((lambda v: v > 0, "must be positive"), (lambda v: v >= 0, "must be >= 0"))
 COMMON_RULES = {  # flag -> (test, what it must be); each script's RULES adds its own flags
     "seed": (lambda v: 0 <= v <= 2**32 - 1 - EVAL_SEED_OFFSET, f"must be in [0, {2**32 - 1 - EVAL_SEED_OFFSET}]"),
     "threads": (lambda v: 1 <= v <= 1024, "must be in [1, 1024]"),
@@ -479,16 +477,16 @@ COMMON_RULES = {  # flag -> (test, what it must be); each script's RULES adds it
 }
 
 
+def fail(flag: str, why: str):
+    sys.exit(f"error: --{flag.replace('_', '-')} {why}")
+
+
 def say(text: str):
-    """print, flushed, that survives its reader going away (`python matd3.py | tee log`: Ctrl-C ends tee too)."""
+    """print, flushed, that outlives its reader (`python matd3.py | tee log`: Ctrl-C ends tee too)."""
     try:
         print(text, flush=True)
     except BrokenPipeError:  # from now on into /dev/null; the run goes on and stops cleanly
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-
-
-def fail(flag: str, why: str):
-    sys.exit(f"error: --{flag.replace('_', '-')} {why}")
 
 
 def parse_args(argv) -> "Args":
@@ -583,10 +581,8 @@ class EnvSpec:
 
     def env_actions(self, actions: np.ndarray) -> dict:
         """[-1, 1] actions [n, act_pad] -> env actions `low + (a + 1) / 2 * (high - low)` (reading.md section 1)."""
-        return {
-            a: self.act_low[i] + (actions[i, : self.act_dims[i]] + 1.0) * 0.5 * (self.act_high[i] - self.act_low[i])
-            for i, a in enumerate(self.agents)
-        }
+        low, high, dims = self.act_low, self.act_high, self.act_dims
+        return {a: low[i] + (actions[i, : dims[i]] + 1.0) * 0.5 * (high[i] - low[i]) for i, a in enumerate(self.agents)}
 
 
 def setup(args, eval_env):
@@ -605,19 +601,16 @@ def setup(args, eval_env):
 
 def check_buffer_memory(capacity: int, device_bytes: int, host_bytes: int, device):
     """A one-line error naming --buffer-size when the replay buffer (bytes per slot) would not fit in memory."""
-    device = torch.device(device)
-    cuda = device.type == "cuda"
-    for on, nbytes in [("cpu", capacity * (host_bytes + (0 if cuda else device_bytes)))] + cuda * [
-        ("cuda", capacity * device_bytes)
-    ]:
-        try:
-            with open("/proc/meminfo") as f:  # MemAvailable, or the GPU's free memory
-                free = next(int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:"))
-            free = torch.cuda.mem_get_info(device)[0] if on == "cuda" else free
-        except (OSError, StopIteration):  # not Linux: not checked
-            continue
-        if nbytes > free:
-            fail("buffer_size", f"{capacity} needs {nbytes / 2**30:.1f} GiB on the {on}, {free / 2**30:.1f} are free")
+    try:  # the free memory: MemAvailable (Linux), or the GPU's; elsewhere not checked
+        with open("/proc/meminfo") as f:
+            free = {"cpu": next(int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:"))}
+    except (OSError, StopIteration):
+        free = {}
+    on_gpu = torch.device(device).type == "cuda"
+    free |= {"cuda": torch.cuda.mem_get_info(device)[0]} if on_gpu else {}
+    for kind, nbytes in (("cuda", device_bytes * on_gpu), ("cpu", host_bytes + device_bytes * (not on_gpu))):
+        if kind in free and capacity * nbytes > free[kind]:
+            fail("buffer_size", f"{capacity} needs {capacity * nbytes / 2**30:.1f} GiB, {free[kind] / 2**30:.1f} free")
 
 
 class NonFiniteLoss(Exception):
@@ -638,11 +631,11 @@ def paper_return(env_id: str, team_return: float, n_agents: int, steps: int = MA
 
 
 def evaluate(actor, spec: EnvSpec, env, env_id: str, episodes: int, device, frames=None, record=0) -> dict:
-    """Mean returns of `episodes` noiseless episodes: team, per agent and paper scale (docs/reading.md section 5);
-    with a `frames` list, the first `record` episodes are rendered into it (env made with rgb_array)."""
+    """Mean returns of `episodes` noiseless episodes: team, per agent and paper scale (docs/reading.md section 5),
+    and the env's own `episode_metrics`; with a `frames` list, the first `record` episodes rendered into it."""
     team, per_agent, metrics = [], [], []
     for episode in range(episodes):
-        (obs, _), ret, steps, film = env.reset(), np.zeros(spec.n), 0, frames is not None and episode < record
+        (obs, _), ret, steps, film = (env.reset(), np.zeros(spec.n), 0, frames is not None and episode < record)
         while env.agents:
             frames.append(env.render()) if film else None
             with torch.no_grad():
@@ -651,7 +644,7 @@ def evaluate(actor, spec: EnvSpec, env, env_id: str, episodes: int, device, fram
             ret, steps = ret + [rew[a] for a in spec.agents], steps + 1
         frames.append(env.render()) if film else None  # the state after the last step: the arrival, capture or crash
         team, per_agent = team + [ret.sum()], per_agent + [ret]
-        metrics.append(infos.get(spec.agents[0], {}).get("episode_metrics", {}))  # the env's own, e.g. success_rate
+        metrics.append(infos.get(spec.agents[0], {}).get("episode_metrics", {}))  # e.g. success_rate
     result = {"team_return": float(np.mean(team))}
     if paper_return(env_id, team[0], spec.n, steps) is not None:
         result["paper_return"] = float(np.mean([paper_return(env_id, t, spec.n, steps) for t in team]))
@@ -669,41 +662,28 @@ def write_gif(path: str, frames, metadata: dict):
     say(f"video written to {path}")
 
 
-def log_episode(writer, step: int, ep_return: float, infos: dict, spec: EnvSpec):
-    writer.add_scalar("charts/episodic_return", ep_return, step)
-    for key, value in infos.get(spec.agents[0], {}).get("episode_metrics", {}).items():  # e.g. success_rate
-        writer.add_scalar(f"charts/{key}", value, step)
-
-
 def log_eval(args, writer, run_dir, step, actor, spec, eval_env, device, clock):
-    """Evaluate (the last one filmed with --capture-video), into TensorBoard, eval.csv and a progress line."""
+    """An evaluation (the last one filmed with --capture-video) into TensorBoard, eval.csv and a progress line."""
     frames = [] if args.capture_video and step == args.total_timesteps else None
     result = evaluate(actor, spec, eval_env, args.env_id, args.eval_episodes, device, frames, 1)
     if frames:
         write_gif(f"{run_dir}/videos/step{step}.gif", frames, eval_env.metadata)
-    new = not os.path.exists(f"{run_dir}/eval.csv")
-    with open(f"{run_dir}/eval.csv", "a") as f:  # the header first in a new file
-        f.write((",".join(["global_step", *result]) + "\n") * new + ",".join(map(str, [step, *result.values()])) + "\n")
+    header = "" if os.path.exists(f"{run_dir}/eval.csv") else ",".join(["global_step", *result]) + "\n"
+    with open(f"{run_dir}/eval.csv", "a") as f:
+        f.write(header + ",".join(map(str, [step, *result.values()])) + "\n")
     for key, value in result.items():
         writer.add_scalar(f"eval/{key}", value, step)
     sps = int(step / (time.time() - clock["start"]))
     writer.add_scalar("charts/SPS", sps, step)
     learn_step, learn_time = clock["learn_step"] or (step, 0)  # the ETA at the speed while learning
-    eta = f"{(args.total_timesteps - step) * (time.time() - learn_time) / (step - learn_step) / 60:.1f}min"
+    eta = f"{(args.total_timesteps - step) * (time.time() - learn_time) / max(step - learn_step, 1) / 60:.1f}min"
     paper = f" paper_return={result['paper_return']:.2f}" if "paper_return" in result else ""
     say(f"step={step} team_return={result['team_return']:.2f}{paper} SPS={sps} ETA={eta if step > learn_step else '?'}")
 
 
-def done_text(args, clock) -> str:
-    elapsed, (learn_step, learn_time) = time.time() - clock["start"], clock["learn_step"] or (0, None)
-    learning = f"{(args.total_timesteps - learn_step) / (time.time() - learn_time):.1f}" if learn_time else "n/a"
-    sps = f"SPS={args.total_timesteps / elapsed:.1f}, SPS while learning={learning}"
-    return f"done: {args.total_timesteps} steps in {elapsed:.1f}s, {sps}"
-
-
 def evaluate_saved(args, spec: EnvSpec, eval_env, device):
     """--eval-only: the actors of --load, --eval-episodes episodes, printed (and a GIF of all with --capture-video)."""
-    actor, frames = load_actor(args.load, spec, args.env_id, device), [] if args.capture_video else None
+    actor, frames = (load_actor(args.load, spec, args.env_id, device), [] if args.capture_video else None)
     result = evaluate(actor, spec, eval_env, args.env_id, args.eval_episodes, device, frames, args.eval_episodes)
     say(f"{args.eval_episodes} episodes of {args.load}: " + ", ".join(f"{k}={v:.3f}" for k, v in result.items()))
     if frames:
@@ -712,47 +692,42 @@ def evaluate_saved(args, spec: EnvSpec, eval_env, device):
 
 # --- The run's folder, saved models, checkpoints and resume ---
 def open_run(args, ckpt):
-    """The run's folder (a new one, never reused; on --resume the checkpoint's) and its TensorBoard writer."""
-    if ckpt:  # TensorBoard drops what the stopped run logged from the checkpoint's step on; eval.csv too
-        run_dir = os.path.dirname(os.path.abspath(args.resume))
-        writer = SummaryWriter(run_dir, purge_step=ckpt["global_step"])
-        return run_dir, keep_eval_rows(f"{run_dir}/eval.csv", ckpt["global_step"], writer)
-    base = run_dir = f"runs/{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    for k in range(2, 10**6):  # two runs started in the same second get their own folders
-        try:
-            os.makedirs(run_dir)
-            break
-        except FileExistsError:
-            run_dir = f"{base}_{k}"
-        except OSError as e:
-            sys.exit(f"error: cannot make the run folder {os.path.abspath(run_dir)}: {e.strerror}")
-    writer = SummaryWriter(run_dir)
-    writer.add_text(
-        "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
-    )
-    return run_dir, writer
-
-
-def keep_eval_rows(path: str, step: int, writer):
-    """On resume: eval.csv's header and its whole rows up to `step` (damaged ones dropped, with a notice); that
-    step's evaluation goes into TensorBoard again (the purge dropped it)."""
+    """The run's folder and TensorBoard: a new folder (never one that exists), or on --resume the checkpoint's, its
+    eval.csv cut back to the checkpoint's step (damaged lines dropped) and TensorBoard purged from that step on."""
+    if not ckpt:
+        base = run_dir = f"runs/{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+        for k in range(2, 10**6):
+            try:
+                os.makedirs(run_dir)
+                break
+            except FileExistsError:  # a run of the same name started in the same second
+                run_dir = f"{base}_{k}"
+            except OSError as e:
+                sys.exit(f"error: cannot make the run folder {os.path.abspath(run_dir)}: {e.strerror}")
+        writer = SummaryWriter(run_dir)
+        writer.add_text(
+            "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+        )
+        return run_dir, writer
+    run_dir, step, path = (os.path.dirname(os.path.abspath(args.resume)), ckpt["global_step"], "")
+    writer, path = SummaryWriter(run_dir, purge_step=step), f"{run_dir}/eval.csv"
     with open(path, "a+", errors="replace") as f:
         f.seek(0)
         header, *lines = f.read().split("\n")
-    if not header.startswith("global_step,"):
-        sys.exit(f"error: --resume: {path} does not start with its header; move it away to resume without it")
-    rows = [r.split(",") for r in lines[:-1] if re.fullmatch(r"[0-9]+(,[-+0-9.einfa]*)+", r.strip())]  # whole lines
-    rows = [r for r in rows if len(r) == header.count(",") + 1]
+    if header and not header.startswith("global_step,"):
+        fail("resume", f"{path} does not start with its header; move it away to resume without it")
+    rows = [r.strip().split(",") for r in lines[:-1] if re.fullmatch(r"[0-9]+(,[-+0-9.einfa]*)+", r.strip())]
+    rows = [r for r in rows if len(r) == header.count(",") + 1]  # whole lines of numbers, one per header field
     if len(rows) < sum(bool(line.strip()) for line in lines):
         say(f"notice: dropped {sum(bool(line.strip()) for line in lines) - len(rows)} damaged line(s) of {path}")
     with open(path + ".tmp", "w") as f:
-        f.write(
-            "".join(line + "\n" for line in [header.strip()] + [",".join(r).strip() for r in rows if int(r[0]) <= step])
+        f.writelines(
+            line + "\n" for line in [header.strip()] * bool(header) + [",".join(r) for r in rows if int(r[0]) <= step]
         )
     os.replace(path + ".tmp", path)
-    for key, value in (kv for r in rows if int(r[0]) == step for kv in zip(header.split(",")[1:], r[1:])):
-        writer.add_scalar(f"eval/{key}", float(value), step) if value else None
-    return writer
+    for key, value in (kv for r in rows if int(r[0]) == step for kv in zip(header.split(",")[1:], r[1:]) if kv[1]):
+        writer.add_scalar(f"eval/{key}", float(value), step)  # the checkpoint's own evaluation, purged with the rest
+    return run_dir, writer
 
 
 def model_record(actor, spec: EnvSpec, args) -> dict:
@@ -770,8 +745,8 @@ def read_saved(path: str, flag: str, spec=None, env_id=None) -> dict:
         sys.exit(f"error: --{flag} {path}: not a model or checkpoint file of these scripts ({type(e).__name__})")
     if spec and data["env_id"] != env_id:
         sys.exit(f"error: --{flag} {path} was written for --env-id {data['env_id']}, not {env_id}")
-    if spec and (data["agents"], data["obs_dims"], data["act_dims"]) != (spec.agents, spec.obs_dims, spec.act_dims):
-        shapes = [(d["agents"], d["obs_dims"], d["act_dims"]) for d in (data, vars(spec))]
+    shapes = [(d["agents"], d["obs_dims"], d["act_dims"]) for d in (data, vars(spec) if spec else data)]
+    if shapes[0] != shapes[1]:
         sys.exit(f"error: --{flag} {path}: its agents and shapes {shapes[0]} do not match {env_id}'s {shapes[1]}")
     return data
 
@@ -811,18 +786,27 @@ def resume_args(args):
 RENDER_KEYS = ("screen", "game_font", "viewer", "renderOn")  # pygame objects: rebuilt, never saved
 
 
+def env_state(env) -> bytes:
+    """Everything an env holds between steps (mpe2: the world, the step count, its RNG, the agent list)."""
+    return pickle.dumps(({k: v for k, v in env.unwrapped.__dict__.items() if k not in RENDER_KEYS}, env.agents))
+
+
+def set_env_state(env, state: bytes):
+    raw, env.agents = pickle.loads(state)
+    env.unwrapped.__dict__.update(raw)
+
+
 def run_state(args, spec, learner, rb, envs, mechanisms: dict) -> dict:
-    """A checkpoint's state: networks and optimisers, the buffer (its data with --checkpoint-buffer), each env's
-    attributes (mpe2: the world, step count and RNG), every RNG, the mechanisms'."""
+    """A checkpoint's state: networks and optimisers, the buffer (its data with --checkpoint-buffer), each env's,
+    every RNG, the mechanisms'."""
     parts = {k: v.state_dict() for k, v in vars(learner).items() if isinstance(v, (nn.Module, torch.optim.Optimizer))}
     state = model_record(learner.actor, spec, args) | {
         "learner": parts,
         "buffer": rb.state_dict(args.checkpoint_buffer),
     }
-    envs = [({k: v for k, v in e.unwrapped.__dict__.items() if k not in RENDER_KEYS}, e.agents) for e in envs]
     cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None
     state |= {
-        "envs": pickle.dumps(envs),
+        "envs": [env_state(e) for e in envs],
         "rng": (random.getstate(), np.random.get_state(), torch.get_rng_state(), cuda),
     }
     return state | {name: m.state_dict() if m else None for name, m in mechanisms.items()}
@@ -837,9 +821,8 @@ def restore(ckpt: dict, learner, rb, envs, mechanisms: dict):
         fail("resume", f"{ckpt['args']['resume']}: its networks do not fit this task ({type(e).__name__})")
     rb.load_state_dict(ckpt["buffer"])
     rb.draws = ckpt["train_step"]  # one batch per training step
-    for env, (raw, agents) in zip(envs, pickle.loads(ckpt["envs"])):
-        env.unwrapped.__dict__.update(raw)
-        env.agents = agents
+    for env, state in zip(envs, ckpt["envs"]):
+        set_env_state(env, state)
     python, numpy, torch_cpu, cuda = ckpt["rng"]
     random.setstate(python), np.random.set_state(numpy), torch.set_rng_state(torch_cpu)
     if cuda is not None and torch.cuda.is_available():
@@ -863,18 +846,9 @@ def save_checkpoint(path: str, state: dict):
             os.remove(path + ".tmp")
 
 
-def stop_text(args, run_dir: str) -> str:
-    if args.checkpoint_buffer:
-        return f"checkpoint with the replay buffer: {run_dir}/checkpoint.pt (continue exactly with --resume)"
-    return (
-        f"checkpoint: {run_dir}/checkpoint.pt, without the replay buffer: --resume refills it, so it is not "
-        "an exact resume (--checkpoint-buffer includes it)"
-    )
-
-
 class StopFlag:
-    """Ctrl-C or SIGTERM: `requested` is set and the loop stops after this step with a checkpoint; a second one
-    raises KeyboardInterrupt (abort, no checkpoint); `ignore()`: neither interrupts the way out."""
+    """The first Ctrl-C or SIGTERM sets `requested`: the loop ends after this step, with a checkpoint; a second one
+    aborts at once (KeyboardInterrupt, no checkpoint)."""
 
     def __init__(self):
         self.requested = False
@@ -887,30 +861,40 @@ class StopFlag:
         self.requested = True
         say("stopping after this step (Ctrl-C again to abort without a checkpoint)")
 
-    def ignore(self):
-        for s in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(s, signal.SIG_IGN)
 
-
-def end_run(error, args, stop, step, save, run_dir, writer, actor, spec, envs):
-    """After the loop: a one-line message for a non-finite loss (with a checkpoint of the last finite state) or a
-    failed write, or a second Ctrl-C's abort; the model (--save-model); files and envs closed; exit 75 if stopped."""
-    stop.ignore()
-    message = f"error: writing into {run_dir} failed at step {step}: {error}" if isinstance(error, OSError) else None
+def end_run(error, args, stop, step, save, run_dir, writer, actor, spec, envs, clock):
+    """After the loop, Ctrl-C and SIGTERM ignored: what ended it in one line (done, stopped, aborted, a non-finite
+    loss with a checkpoint of the last finite state, a failed write); the model (--save-model); files closed."""
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, signal.SIG_IGN)
     if isinstance(error, NonFiniteLoss):
-        message = f"error: non-finite {error} at step {step}; training stopped. Checkpoint of the last finite state: "
-        message += save(step + 1)
-    if isinstance(error, KeyboardInterrupt):
-        say(f"aborted at step {step}; logs flushed, no checkpoint")
+        error = SystemExit(
+            f"error: non-finite {error} at step {step}; training stopped. Checkpoint of the last "
+            f"finite state: {save(step + 1)}"
+        )
+    elif isinstance(error, OSError):  # eval.csv, a GIF, ...: say what failed and where
+        error = SystemExit(f"error: writing into {run_dir} failed at step {step}: {error}")
+    elif isinstance(error, KeyboardInterrupt) or stop.requested and error is None:
+        exact = (
+            "with the replay buffer: --resume is exact"
+            if args.checkpoint_buffer
+            else ("without the replay buffer: --resume refills it, not exactly (--checkpoint-buffer saves it)")
+        )
+        stopped = f"stopped at step {step + 1}; checkpoint {run_dir}/checkpoint.pt {exact}"
+        say(f"aborted at step {step}; logs flushed, no checkpoint" if error else stopped)
+        error = SystemExit(EXIT_STOPPED)  # not finished: a sweep must not count it as done
+    elif error is None:
+        elapsed, (learn_step, learn_time) = (time.time() - clock["start"], clock["learn_step"] or (0, 0))
+        learning = f"{(step + 1 - learn_step) / (time.time() - learn_time):.1f}" if learn_time else "n/a"
+        sps = f"SPS={args.total_timesteps / elapsed:.1f}, SPS while learning={learning}"
+        say(f"done: {args.total_timesteps} steps in {elapsed:.1f}s, {sps}")
     if args.save_model:
         torch.save(model_record(actor, spec, args), f"{run_dir}/{args.exp_name}.cleanrl_model")
         say(f"model saved to {run_dir}/{args.exp_name}.cleanrl_model")
     writer.close()
     [env.close() for env in envs]
-    if isinstance(error, SystemExit):
+    if error is not None:
         raise error
-    if message or stop.requested or error:
-        sys.exit(message or EXIT_STOPPED)
 
 
 # --- This script's flags: their rules and the relations between them ---

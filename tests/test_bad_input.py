@@ -96,7 +96,6 @@ def run_main(script, argv, cwd, monkeypatch):
     """The script's command line, in this process (no torch import per case); returns the exit message."""
     monkeypatch.chdir(cwd)
     monkeypatch.setattr(sys, "argv", [script, *argv])
-    monkeypatch.setattr(sys, "stdout", sys.stdout)  # the scripts wrap stdout: put it back afterwards
     with pytest.raises(SystemExit) as exc:
         runpy.run_path(os.path.join(ROOT, script), run_name="__main__")
     return exc.value.code
@@ -115,6 +114,7 @@ def table(script, saved):
         (["--eval-only", "--load", saved["corrupt"]], "not a model or checkpoint"),
         (["--resume", saved[(other, "checkpoint")]], f"written by {other}"),
         (["--resume", saved[(script, "other_task")]], "written for --env-id simple_speaker_listener_v4"),
+        (["--resume", saved[(script, "checkpoint")], "--env-id", "simple_v3"], "written for --env-id simple_spread_v3"),
         (["--resume", saved[(script, "bad_shape")]], "do not match"),
         (["--resume", saved[(script, "model")]], "not a checkpoint"),
         (["--eval-only", "--load", saved[(script, "other_task")]], "written for --env-id simple_speaker_listener_v4"),
@@ -188,9 +188,9 @@ def test_every_numeric_flag_refuses_non_finite_and_out_of_range_values(script):
         validate(Args())  # the defaults pass
 
 
-def test_scientific_notation_for_step_counts(tmp_path):
-    flags = TINY[2:] + ["--total-timesteps", "3e2"]
-    assert "done: 300 steps" in run_script("matd3.py", flags, tmp_path).stdout
+def test_an_integer_flag_says_how_to_write_one(tmp_path, monkeypatch):
+    message = run_main("matd3.py", ["--total-timesteps", "3e2"], tmp_path, monkeypatch)
+    assert message == "error: --total-timesteps needs an integer, e.g. 100000, got '3e2'"
 
 
 # run a script with mpe2.simple_spread_v3 missing, as under mpe2 1.2 (which renamed it simple_spread_v4)
@@ -212,3 +212,25 @@ def test_an_mpe2_without_the_task_is_one_line(script, tmp_path):
                           "--env-id", "simple_spread_v3"], cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert out.returncode == 1 and "Traceback" not in out.stderr, out.stderr
     assert out.stderr.strip().startswith("error: --env-id simple_spread_v3: mpe2 ") and "mpe2<1.2" in out.stderr
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_a_runs_path_that_is_a_file_is_one_line(script, tmp_path):
+    (tmp_path / "runs").write_text("not a folder")
+    out = run_script(script, TINY, tmp_path, check=False)
+    assert out.returncode == 1 and "Traceback" not in out.stderr, out.stderr
+    assert out.stderr.strip().splitlines() == [f"error: cannot make the run folder {tmp_path}/runs/" + out.stderr.split(
+        "/runs/", 1)[1].strip()] and "Not a directory" in out.stderr
+
+
+def test_flags_that_a_mechanism_overrides_get_one_warning_each(capsys):
+    module = runpy.run_path(os.path.join(ROOT, "matd3_ahd.py"), run_name="walk")
+    module["validate"](module["Args"](policy_frequency=3, aep=False, aep_window=5, exploration_noise=0.3))
+    assert sorted(capsys.readouterr().out.splitlines()) == [
+        "warning: --aep-window does nothing with --no-aep",
+        "warning: --policy-frequency does nothing with DDU on (it sets the actor delay)"]
+    module["validate"](module["Args"](exploration_noise=0.3, ddu=False))
+    assert capsys.readouterr().out == "warning: --exploration-noise does nothing with AEP on (it sets the noise)\n"
+    module = runpy.run_path(os.path.join(ROOT, "maddpg.py"), run_name="walk")
+    module["validate"](module["Args"](aep_window=5))
+    assert capsys.readouterr().out == "warning: --aep-window does nothing without --aep\n"

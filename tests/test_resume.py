@@ -38,9 +38,9 @@ def test_ctrl_c_then_resume_equals_uninterrupted(script, tmp_path):
     assert proc.returncode == 75 and "stopped at step" in out and "Traceback" not in err, out + err
     ckpt = glob.glob(str(tmp_path / "b" / "runs" / "*" / "checkpoint.pt"))[0]
     assert len(eval_csv(tmp_path / "b").splitlines()) < 9  # it really stopped early
-    env_id = CASES[script][CASES[script].index("--env-id") + 1] if "--env-id" in CASES[script] else "simple_spread_v3"
-    res = run_script(script, ["--resume", ckpt, "--env-id", env_id], tmp_path / "b")
-    assert "resuming" in res.stdout
+    assert "without the replay buffer" not in out and "with the replay buffer" in out  # --checkpoint-buffer
+    res = run_script(script, ["--resume", ckpt], tmp_path / "b")  # the env id comes from the checkpoint
+    assert "resuming" in res.stdout and "empty replay buffer" not in res.stdout
     assert eval_csv(tmp_path / "b") == eval_csv(tmp_path / "a")
     assert not glob.glob(str(tmp_path / "b" / "runs" / "*" / "*.tmp"))  # atomic writes leave no temp file
     # TensorBoard too: every evaluation of the uninterrupted run, at its step, with its value
@@ -161,7 +161,6 @@ def test_runs_started_in_the_same_second_get_their_own_folders(tmp_path, monkeyp
 
     clock = itertools.count(1_800_000_000.0, 1e-6)
     monkeypatch.setattr(time, "time", lambda: next(clock))  # both runs start in the same second
-    monkeypatch.setattr(sys, "stdout", sys.stdout)  # the scripts wrap stdout; put it back afterwards
     handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     monkeypatch.chdir(tmp_path)
     try:
@@ -200,8 +199,8 @@ def test_resume_repairs_a_damaged_eval_csv(tmp_path):
     path = os.path.join(run, "eval.csv")
     with open(path, "rb") as f:
         good = f.read()
-    lines = good.split(b"\r\n")
-    damaged = lines[0] + b"\r\n" + lines[1] + b"\r\n\r\ngarbage,line\r\n\xff\xfe\x00binary\r\n" + lines[2] + b"\r\n30"
+    lines = good.split(b"\n")
+    damaged = lines[0] + b"\r\n" + lines[1] + b"\n\ngarbage,line\n\xff\xfe\x00binary\r\n" + lines[2] + b"\n30"
     with open(path, "wb") as f:
         f.write(damaged)  # a blank, a garbage and a binary line, then a row cut off mid-write
     out = run_script("matd3.py", ["--resume", os.path.join(run, "checkpoint.pt"), "--total-timesteps", "450"], tmp_path / "b")
@@ -211,7 +210,7 @@ def test_resume_repairs_a_damaged_eval_csv(tmp_path):
     with open(os.path.join(run_dir(tmp_path / "a"), "eval.csv"), "rb") as f:
         assert repaired == f.read()  # same rows, one line ending throughout
     with open(path, "wb") as f:
-        f.write(b"\r\n".join(lines[1:]))  # its header lost
+        f.write(b"\n".join(lines[1:]))  # its header lost
     out = run_script("matd3.py", ["--resume", os.path.join(run, "checkpoint.pt"), "--total-timesteps", "600"],
                      tmp_path / "b", check=False)
     assert out.returncode != 0 and "Traceback" not in out.stderr and "header" in out.stderr.strip().splitlines()[-1]
@@ -238,11 +237,11 @@ def test_failed_checkpoint_write_keeps_the_previous_one_and_says_why(tmp_path, m
         raise OSError(errno.ENOSPC, "No space left on device")
 
     monkeypatch.setattr(torch, "save", full_disk)
-    with pytest.raises(module["WriteError"], match="No space left.*disk full.*previous checkpoint is kept"):
+    with pytest.raises(SystemExit, match="No space left.*disk full.*previous checkpoint is kept"):
         module["save_checkpoint"](path, {"step": 2})
     monkeypatch.undo()
     assert torch.load(path, weights_only=False) == {"step": 1} and os.listdir(tmp_path) == ["checkpoint.pt"]
-    with pytest.raises(module["WriteError"], match="no_such_folder"):
+    with pytest.raises(SystemExit, match="no_such_folder"):
         module["save_checkpoint"](str(tmp_path / "no_such_folder" / "checkpoint.pt"), {"step": 3})
 
 
@@ -254,11 +253,13 @@ class SignalDuringPickling:
         return (int, (7,))
 
 
-def test_ctrl_c_during_a_checkpoint_write_waits_for_the_rename(tmp_path):
+def test_ctrl_c_during_a_checkpoint_write_keeps_the_previous_one_whole(tmp_path):
+    """A second Ctrl-C (KeyboardInterrupt) in the middle of torch.save: the previous checkpoint stays, no temp file."""
     import torch
 
     module = load_script("matd3.py")
     path = str(tmp_path / "checkpoint.pt")
+    module["save_checkpoint"](path, {"step": 4})
     previous = signal.getsignal(signal.SIGINT)
     try:
         signal.signal(signal.SIGINT, signal.default_int_handler)  # Ctrl-C raises KeyboardInterrupt, as the second one does
@@ -266,7 +267,7 @@ def test_ctrl_c_during_a_checkpoint_write_waits_for_the_rename(tmp_path):
             module["save_checkpoint"](path, {"step": 5, "x": SignalDuringPickling()})
     finally:
         signal.signal(signal.SIGINT, previous)
-    assert torch.load(path, weights_only=False) == {"step": 5, "x": 7}  # the whole checkpoint, then the interrupt
+    assert torch.load(path, weights_only=False) == {"step": 4}
     assert os.listdir(tmp_path) == ["checkpoint.pt"]
 
 
@@ -309,7 +310,6 @@ def run_with_ctrl_c_at_update(n_signals, tmp_path, monkeypatch):
 
     ns["MATD3"], ns["print"] = Learner, recording_print
     monkeypatch.chdir(tmp_path)
-    monkeypatch.setattr(sys, "stdout", sys.stdout)  # the script wraps stdout; put it back afterwards
     handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     flags = [*FLAGS, "--env-id", "simple_speaker_listener_v4", "--checkpoint-every", "100", "--eval-every", "150"]
     try:
@@ -344,25 +344,8 @@ def test_one_ctrl_c_stops_after_the_step_with_signals_ignored_on_the_way_out(tmp
     code, printed, run = run_with_ctrl_c_at_update(1, tmp_path, monkeypatch)
     handler = {text.split(";")[0]: h for text, h in printed}
     assert code == 75 and "stopped at step 164" in handler, printed
-    assert handler["stopped at step 164"] == signal.SIG_IGN  # the loop called shutting_down() before it
+    assert handler["stopped at step 164"] == signal.SIG_IGN  # end_run ignores Ctrl-C before it says so
     assert torch.load(os.path.join(run, "checkpoint.pt"), weights_only=False)["global_step"] == 164
-
-
-def test_ctrl_c_while_shutting_down_is_ignored():
-    """After the loop (checkpoint written, 'stopped at step' printed) the model and logs are written with Ctrl-C and
-    SIGTERM ignored: neither can interrupt the way out."""
-    module = load_script("matd3.py")
-    handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
-    try:
-        flag = module["StopFlag"]()
-        flag.shutting_down()
-        assert signal.getsignal(signal.SIGINT) == signal.SIG_IGN and signal.getsignal(signal.SIGTERM) == signal.SIG_IGN
-        os.kill(os.getpid(), signal.SIGINT)
-        os.kill(os.getpid(), signal.SIGTERM)  # would end this test process if it were not ignored
-        assert not flag.requested
-    finally:
-        signal.signal(signal.SIGINT, handlers[0])
-        signal.signal(signal.SIGTERM, handlers[1])
 
 
 @pytest.mark.parametrize("script", sorted(CASES))

@@ -32,7 +32,7 @@ def test_script_runs_and_logs(script, env_id, tmp_path):
         for tag in ([f"aep/noise_std_agent{i}" for i in range(n)] + [f"aep/threshold_agent{i}" for i in range(n)]
                     + [f"hsp/priority_cluster{k}" for k in range(8)] + [f"hsp/size_cluster{k}" for k in range(8)]
                     + ["hsp/is_weight_mean", "ddu/actor_interval", "ddu/td_ewma"]):
-            assert tag in scalars, tag
+            assert tag in scalars and all(math.isfinite(v) for v in scalars[tag]), tag  # no NaN threshold first
     model = os.path.join(run, {"maddpg.py": "maddpg", "matd3.py": "matd3", "matd3_ahd.py": "matd3_ahd"}[script] + ".cleanrl_model")
     assert os.path.isfile(model)
     # the saved actors load back and evaluate
@@ -97,3 +97,10 @@ def test_maddpg_aep_logs_noise(tmp_path):
     assert "__maddpg_aep__" in os.path.basename(run)
     sigma = tb_scalars(run)["aep/noise_std_agent0"]
     assert all(0.05 <= s <= 0.2 for s in sigma) and sigma[-1] < 0.2  # moved from sigma_0 = sigma_max
+
+
+def test_the_eta_is_measured_once_learning_runs(tmp_path):
+    flags = ["--total-timesteps", "300", "--learning-starts", "200", "--batch-size", "32", "--buffer-size", "1000",
+             "--eval-every", "150", "--eval-episodes", "1"]
+    lines = [x for x in run_script("matd3.py", flags, tmp_path).stdout.splitlines() if x.startswith("step=")]
+    assert lines[0].endswith(" ETA=?") and lines[1].endswith(" ETA=0.0min"), lines

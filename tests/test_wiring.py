@@ -201,8 +201,10 @@ def test_is_weights_reach_the_critic_loss():
     weights = torch.from_numpy(rng.uniform(0.1, 1.0, 32)).float()
     torch.manual_seed(0)
     learners = [ns["MATD3"](spec, args, "cpu") for _ in range(3)]
+    state = {k: v.state_dict() for k, v in vars(learners[0]).items() if hasattr(v, "state_dict")}
     for other in learners[1:]:
-        ns["load_learner_state"](other, ns["learner_state"](learners[0]))
+        for key, value in state.items():
+            getattr(other, key).load_state_dict(value)
     hand, weighted, unit = learners
     torch.manual_seed(1)  # the same target-smoothing noise in all three
     y = hand.td_target(batch)
