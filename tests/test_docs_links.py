@@ -65,18 +65,26 @@ def test_every_relative_link_and_image_resolves():
 def test_the_checker_finds_broken_links_and_anchors(tmp_path):
     (tmp_path / "docs").mkdir()
     (tmp_path / "fig.png").write_bytes(b"")
-    (tmp_path / "docs" / "page.md").write_text("# A page\n\n## Stage 2 (5e5 steps, the paper's budget)\n\n## Notes\n"
-                                               "\n## Notes\n")
+    (tmp_path / "docs" / "page.md").write_text(
+        "# A page\n\n## Stage 2 (5e5 steps, the paper's budget)\n\n## Notes\n\n## Notes\n"
+    )
     readme = tmp_path / "README.md"
-    good = ("[page](docs/page.md) ![fig](fig.png) [x](docs/page.md#stage-2-5e5-steps-the-papers-budget) "
-            "[y](docs/page.md#notes-1) [top](#title) [web](https://example.org/missing) `[no](link.md)`\n"
-            "# Title\n```\n[not a link](nowhere.md)\n```\n")
+    good = (
+        "[page](docs/page.md) ![fig](fig.png) [x](docs/page.md#stage-2-5e5-steps-the-papers-budget) "
+        "[y](docs/page.md#notes-1) [top](#title) [web](https://example.org/missing) `[no](link.md)`\n"
+        "# Title\n```\n[not a link](nowhere.md)\n```\n"
+    )
     readme.write_text(good)
     assert broken_links(str(readme)) == []
-    bad = {"[gone](docs/gone.md)": "docs/gone.md", "![fig](figure.png)": "figure.png",
-           "[x](docs/page.md#stage-2)": "docs/page.md#stage-2", "[y](docs/page.md#notes-2)": "docs/page.md#notes-2",
-           "[z](#no-such-heading)": "#no-such-heading", '<img src="missing.gif">': "missing.gif",
-           "[up](../no-such-page.md)": "../no-such-page.md"}
+    bad = {
+        "[gone](docs/gone.md)": "docs/gone.md",
+        "![fig](figure.png)": "figure.png",
+        "[x](docs/page.md#stage-2)": "docs/page.md#stage-2",
+        "[y](docs/page.md#notes-2)": "docs/page.md#notes-2",
+        "[z](#no-such-heading)": "#no-such-heading",
+        '<img src="missing.gif">': "missing.gif",
+        "[up](../no-such-page.md)": "../no-such-page.md",
+    }
     for link, target in bad.items():
         readme.write_text(good + link + "\n")
         assert broken_links(str(readme)) == [target], link

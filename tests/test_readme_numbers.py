@@ -42,8 +42,8 @@ def read(path):
         return f.read()
 
 
-def quote(m, s, l, h, v):
-    return {"m": m, "s": s, "l": l, "h": h, "v": v}
+def quote(m, s, lo, hi, v):
+    return {"m": m, "s": s, "l": lo, "h": hi, "v": v}
 
 
 def readme_quotes(text):
@@ -137,7 +137,7 @@ def done_runs(folder):
             seconds = float(f.read().split()[0])
         with open(os.path.join(run, "flags.json")) as f:
             steps = int(float(re.search(r'"--total-timesteps",\s*"([^"]+)"', f.read())[1]))
-        runs[(env_id, label, int(seed[len("seed"):]))] = (seconds, steps)
+        runs[(env_id, label, int(seed[len("seed") :]))] = (seconds, steps)
     return runs
 
 
@@ -158,8 +158,12 @@ def cost_table_errors(page, folders):
     for folder, runs in folders.items():
         if folder in rows:
             steps = {s for _, s in runs.values()}
-            want = (str(len(runs)), f"{steps.pop():.0e}".replace("+0", "") if len(steps) == 1 else "mixed",
-                    minutes(runs), f"{sum(s for s, _ in runs.values()) / 3600:.1f}")
+            want = (
+                str(len(runs)),
+                f"{steps.pop():.0e}".replace("+0", "") if len(steps) == 1 else "mixed",
+                minutes(runs),
+                f"{sum(s for s, _ in runs.values()) / 3600:.1f}",
+            )
             if rows[folder] != want:
                 errors.append(f"{folder}: page {rows[folder]}, committed {want}")
     total = COST_ALL.search(page)
@@ -178,10 +182,11 @@ def test_the_cost_table_is_the_committed_runs():
 
 
 def test_the_cost_table_check_finds_a_stale_a_missing_and_an_extra_row():
-    folders = {"results/a": {("t", "x", 1): (600.0, 100000), ("t", "x", 2): (1200.0, 100000)},
-               "results/b": {("t", "y", 1): (7200.0, 500000)}}
-    good = ("| `results/a` | 2 | 1e5 | 10-20 | 0.5 |\n| `results/b` | 1 | 5e5 | 120-120 | 2.0 |\n"
-            "| all | 3 | | | 2.5 |\n")
+    folders = {
+        "results/a": {("t", "x", 1): (600.0, 100000), ("t", "x", 2): (1200.0, 100000)},
+        "results/b": {("t", "y", 1): (7200.0, 500000)},
+    }
+    good = "| `results/a` | 2 | 1e5 | 10-20 | 0.5 |\n| `results/b` | 1 | 5e5 | 120-120 | 2.0 |\n| all | 3 | | | 2.5 |\n"
     assert cost_table_errors(good, folders) == []
     assert len(cost_table_errors(good.replace("10-20", "10-21"), folders)) == 1  # minutes
     assert len(cost_table_errors(good.replace("| 2 | 1e5", "| 3 | 1e5"), folders)) == 1  # run count
