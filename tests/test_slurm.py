@@ -1,6 +1,9 @@
 """tools/sweep.py --backend slurm against a real one-node Slurm (tools/slurm_local.sh): the same run folders as
 the local backend; a cancelled task resumes from its checkpoint when resubmitted, one warned of its time limit
-requeues itself; --status; bad input. Skipped only where Slurm cannot be installed (not root, no apt)."""
+requeues itself; --status. Opt-in, as they start Slurm daemons as root and write /etc/slurm/slurm.conf: they run
+with MATD3_AHD_SLURM_TESTS=1 where Slurm is installed (`sudo tools/slurm_local.sh install`; .ci/run does both)
+and are skipped otherwise. The Slurm flags' checks and the batch script are tested without Slurm in
+tests/test_sweep.py."""
 import contextlib
 import fcntl
 import glob
@@ -17,6 +20,8 @@ from helpers import ROOT, TINY
 sys.path.insert(0, os.path.join(ROOT, "tools"))
 import sweep  # noqa: E402
 
+OPT_IN = "set MATD3_AHD_SLURM_TESTS=1 to run them against a one-node Slurm (root; `sudo tools/slurm_local.sh install`)"
+pytestmark = pytest.mark.skipif(os.environ.get("MATD3_AHD_SLURM_TESTS") != "1", reason=OPT_IN)
 ENV = "simple_speaker_listener_v4"
 SLURM_LOCAL = os.path.join(ROOT, "tools", "slurm_local.sh")
 # long enough that a fast machine is still training when the test signals it at step 300: 900 steps took
@@ -113,9 +118,11 @@ def slurm_cluster():
         answers = shutil.which("sinfo") and subprocess.run(["sinfo", "-h"], capture_output=True).returncode == 0
         if answers and not ours:
             pytest.skip("a Slurm that tools/slurm_local.sh did not start answers here: not testing against it")
+        missing = [cmd for cmd in ("slurmctld", "slurmd", "sbatch", "munged") if shutil.which(cmd) is None]
+        if missing:  # `up` would install them: that is for .ci/run or the user to do, not for a test
+            pytest.fail(f"MATD3_AHD_SLURM_TESTS=1, but Slurm is not installed here (no {', '.join(missing)}): run "
+                        "`sudo tools/slurm_local.sh install` first")
         up = subprocess.run([SLURM_LOCAL, "up"], capture_output=True, text=True, timeout=600)
-        if up.returncode == 3:
-            pytest.skip(f"Slurm cannot be installed or started here: {up.stderr.strip()}")
         assert up.returncode == 0, up.stdout + up.stderr
         state["pids"].append(os.getpid())
     yield
@@ -189,20 +196,3 @@ def test_cancelled_task_resumes_and_warned_task_requeues_itself(tmp_path, slurm_
         assert "resume from step" in open(log).read() and "resuming" in training_log(scratch, seed)
         assert published(out, "matd3", seed) == published(tmp_path / "local", "matd3", seed)
     assert "2 finished, 0 running, 0 queued, 0 failed" in status(path, scratch)
-
-
-def test_slurm_bad_input(tmp_path):
-    path = write_sweep(tmp_path / "sweep.json", tmp_path / "out", {"matd3": ["matd3.py"]}, [1], TINY)
-    scratch = ["--scratch", str(tmp_path / "s")]
-    no_slurm = {**os.environ, "PATH": str(tmp_path)}  # no sbatch on PATH
-    proc = sweep_cli(path, "--backend", "slurm", *scratch, env=no_slurm)
-    assert proc.returncode == 1 and proc.stderr.count("\n") == 1, proc.stderr
-    assert "sbatch" in proc.stderr and "not on PATH" in proc.stderr and "slurm_local.sh up" in proc.stderr
-    for argv, expected in ((["--time-limit", "2"], "--time-limit .* at least 5"),
-                           (["--max-concurrent", "0"], "--max-concurrent must be at least 1"),
-                           (["--cpus-per-run", "0"], "--cpus-per-run"), (["--mem-per-run", "0"], "--mem-per-run")):
-        with pytest.raises(SystemExit, match=expected):
-            sweep.main([path, "--backend", "slurm", *scratch, *argv])
-    with pytest.raises(SystemExit, match="are for --backend slurm"):
-        sweep.main([path, "--partition", "debug", *scratch])
-    assert not (tmp_path / "out").exists()  # nothing was submitted or written

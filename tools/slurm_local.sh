@@ -3,14 +3,15 @@
 #
 #   sudo tools/slurm_local.sh up       # install (Debian/Ubuntu, apt) and start munged, slurmctld, slurmd
 #   tools/slurm_local.sh status        # the node and the queue
-#   sudo tools/slurm_local.sh down     # cancel every job, stop the Slurm daemons
+#   sudo tools/slurm_local.sh down     # cancel every job, stop the Slurm daemons, remove the slurm.conf of `up`
 #   sudo tools/slurm_local.sh install  # only install the packages
 #
 # Needs root (apt-get, and SlurmUser=root) and no systemd. `up` writes /etc/slurm/slurm.conf (one
-# node: this machine with all its cores, one partition "debug") and keeps Slurm's state, spool,
-# logs and pid files in $SLURM_LOCAL_DIR (default /tmp/slurm_local), which it wipes at each start:
-# stale state would bring back old jobs. `up` on a running Slurm changes nothing; `down` then `up`
-# starts afresh. Exit status 3: Slurm cannot be installed here (not root, no apt-get, apt failed).
+# node: this machine with all its cores, one partition "debug"), which `down` removes again, and keeps
+# Slurm's state, spool, logs and pid files in $SLURM_LOCAL_DIR (default /tmp/slurm_local), which it
+# wipes at each start: stale state would bring back old jobs. `up` on a running Slurm changes nothing;
+# `down` then `up` starts afresh. The installed packages stay (remove them with apt-get if you like).
+# Exit status 3: Slurm cannot be installed here (not root, no apt-get, apt failed).
 set -euo pipefail
 
 DIR=${SLURM_LOCAL_DIR:-/tmp/slurm_local}
@@ -141,6 +142,7 @@ down() {
     stop "$DIR/slurmctld.pid"
     [[ -f $DIR/munged.ours ]] && stop /run/munge/munged.pid
     rm -f "$DIR/munged.ours"
+    if [[ -w $CONF ]] && grep -qF "$MARK" "$CONF"; then rm -f "$CONF"; fi  # ours: nothing of it is left behind
     [[ ${1:-} == quiet ]] || say "down"
 }
 
