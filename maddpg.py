@@ -21,6 +21,7 @@ checkpoints and resume, signals) that a reader may skip.
 
 import dataclasses
 import importlib.metadata
+import importlib.util
 import math
 import os
 import pickle
@@ -35,13 +36,15 @@ import numpy as np
 import torch
 import torch.nn as nn
 import tyro
+from gymnasium.spaces import Box
+from pettingzoo import ParallelEnv
 from torch.utils.tensorboard import SummaryWriter
 
 
 @dataclass
 class Args:
     # The task and MATD3 (docs/reading.md sections 1-3; the paper's Table 5)
-    env_id: str = "simple_spread_v3"  # an mpe2 task, `simple_spread_multigoal` or `multi_robot_nav[_obstacles]`
+    env_id: str = "simple_spread_v3"  # an mpe2 task or ours (ENV_IDS), or your own env: FILE.py:FUNC, module:FUNC
     total_timesteps: int = 500_000  # total env steps (one step = all agents act once)
     seed: int = 1  # seed of the experiment
     buffer_size: int = 1_000_000  # the replay memory buffer size
@@ -78,6 +81,9 @@ class Args:
     eval_only: bool = False  # evaluate the actors of `--load` for `--eval-episodes` episodes and exit
     threads: int = 1  # number of torch CPU threads
     cuda: bool = False  # if toggled, use CUDA when available (64-64 MLPs are usually fastest on the CPU)
+    track: bool = False  # if toggled, this experiment will be tracked with Weights and Biases
+    wandb_project_name: str = "cleanRL"  # the wandb's project name
+    wandb_entity: str = ""  # the entity (team) of wandb's project (empty: your default entity)
 
 
 # --- Networks: every agent's actor (or critic) is one member of a batched MLP (docs/reading.md section 2) ---
@@ -409,7 +415,7 @@ def main(args) -> None:
             obs_np = next_obs_np
             if not env.agents:
                 writer.add_scalar("charts/episodic_return", ep_return, global_step)
-                for key, value in infos[spec.agents[0]].get("episode_metrics", {}).items():  # e.g. success_rate
+                for key, value in infos.get(spec.agents[0], {}).get("episode_metrics", {}).items():  # success_rate
                     writer.add_scalar(f"charts/{key}", value, global_step)
                 obs_np, ep_return = spec.obs_array(env.reset()[0]), 0.0
 
@@ -497,7 +503,9 @@ def parse_args(argv) -> "Args":
             kinds.get(flag, str)(value)
         except ValueError:
             fail(flag[2:], f"needs {'an integer, e.g. 100000' if kinds[flag] is int else 'a number'}, got {value!r}")
-    return tyro.cli(Args, args=argv)
+    args = tyro.cli(Args, args=argv)
+    path, _, func = args.env_id.rpartition(":")  # a user's env file: absolute, so that --resume finds it from anywhere
+    return dataclasses.replace(args, env_id=f"{os.path.abspath(path)}:{func}") if path.endswith(".py") else args
 
 
 def check_args(args, rules: dict, relations: list, unused: dict) -> None:
@@ -508,11 +516,13 @@ def check_args(args, rules: dict, relations: list, unused: dict) -> None:
             fail(name, f"must be a finite number, got {value}")
         if name in rules and not rules[name][0](value):
             fail(name, f"{rules[name][1]}, got {value}")
+    known = f"known ids: {', '.join(ENV_IDS)}, or your own env's FILE.py:FUNC or module:FUNC"
     plain = args.exp_name not in (".", "..") and not any(c in args.exp_name for c in "/\\" + os.sep)
     for bad, flag, why in relations + [
         (args.batch_size > args.buffer_size, "batch_size", f"({args.batch_size}) must not exceed --buffer-size"),
         (not plain, "exp_name", f"must be a plain name (no path separator, not '..'), got {args.exp_name!r}"),
-        (args.env_id not in ENV_IDS, "env_id", f"'{args.env_id}' is unknown; known ids: {', '.join(ENV_IDS)}"),
+        (":" not in args.env_id and args.env_id not in ENV_IDS, "env_id", f"'{args.env_id}' is unknown; {known}"),
+        (args.track and not importlib.util.find_spec("wandb"), "track", "needs wandb: pip install wandb"),
         (args.eval_only and not args.load, "eval_only", "needs --load PATH"),
         (args.load and not os.path.isfile(args.load), "load", f"'{args.load}' is not a file"),
         (args.resume and not os.path.isfile(args.resume), "resume", f"'{args.resume}' is not a file"),
@@ -539,6 +549,8 @@ ENV_IDS = (MPE2_ENV_IDS + " simple_crypto_v3 simple_push_v3 simple_tag_v3 simple
 
 def make_env(env_id: str, render_mode=None):
     """A PettingZoo parallel env with continuous actions (mpe2: the 25-step limit, docs/reading.md section 1)."""
+    if ":" in env_id:
+        return user_env(env_id, render_mode)
     name, kwargs = EXTRA_ENVS.get(env_id, (f"mpe2.{env_id}", {"max_cycles": MAX_CYCLES}))
     try:
         module = importlib.import_module(name)
@@ -552,6 +564,30 @@ def make_env(env_id: str, render_mode=None):
             "renamed simple_spread_v3 and simple_tag_v3 to _v4); install requirements.txt's mpe2<1.2"
         )
     return module.parallel_env(continuous_actions=True, render_mode=render_mode, **kwargs)
+
+
+def user_env(env_id: str, render_mode=None):
+    """FUNC(render_mode=...) of `FILE.py:FUNC` or `module:FUNC`: a ParallelEnv with 1-D Box spaces (README.md)."""
+    where, _, func = env_id.rpartition(":")
+    if where.endswith(".py") and os.path.isfile(where):  # a file: imported as a module from its folder
+        sys.path.insert(0, os.path.dirname(where))
+        where = os.path.basename(where)[: -len(".py")]
+    try:
+        module = importlib.import_module(where)
+    except ModuleNotFoundError as missing:  # no such file or module, or a module that one of its imports lacks
+        sys.exit(f"error: --env-id {env_id}: {'no such file' if where.endswith('.py') else missing}")
+    if not callable(getattr(module, func, None)):
+        sys.exit(f"error: --env-id {env_id}: {where} has no function {func}")
+    env = getattr(module, func)(render_mode=render_mode)
+    if not isinstance(env, ParallelEnv):
+        sys.exit(f"error: --env-id {env_id}: {func}() returned a {type(env).__name__}, not a PettingZoo ParallelEnv")
+    for agent, kind in [(a, k) for a in env.possible_agents for k in ("observation", "action")]:
+        space = getattr(env, f"{kind}_space")(agent)
+        if not (isinstance(space, Box) and len(space.shape) == 1 and (kind == "observation" or space.is_bounded())):
+            sys.exit(f"error: --env-id {env_id}: {agent} has {kind}s {space}; needs Box {kind}s (1-D, actions bounded)")
+    if render_mode and render_mode not in getattr(env, "metadata", {}).get("render_modes", []):
+        fail("capture_video", f"needs an env that renders {render_mode} (its metadata's render_modes)")
+    return env
 
 
 class EnvSpec:
@@ -574,6 +610,8 @@ class EnvSpec:
 
     def obs_array(self, obs: dict) -> np.ndarray:
         """Observations dict -> zero-padded float32 array [n, obs_pad]."""
+        if obs.keys() != set(self.agents):  # an agent left or joined before the episode's end
+            sys.exit(f"error: the env's agents changed during an episode ({', '.join(obs)}); all must act to its end")
         out = np.zeros((self.n, self.obs_pad), dtype=np.float32)
         for i, a in enumerate(self.agents):
             out[i, : self.obs_dims[i]] = obs[a]
@@ -694,8 +732,10 @@ def evaluate_saved(args, spec: EnvSpec, eval_env, device):
 def open_run(args, ckpt):
     """The run's folder and TensorBoard: a new folder (never one that exists), or on --resume the checkpoint's, its
     eval.csv cut back to the checkpoint's step (damaged lines dropped) and TensorBoard purged from that step on."""
+    run_dir = os.path.dirname(os.path.abspath(args.resume)) if ckpt else None
     if not ckpt:
-        base = run_dir = f"runs/{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+        task = re.sub(r"(\.py)?:", "_", os.path.basename(args.env_id))  # a user's dir/FILE.py:FUNC: FILE_FUNC
+        base = run_dir = f"runs/{task}__{args.exp_name}__{args.seed}__{int(time.time())}"
         for k in range(2, 10**6):
             try:
                 os.makedirs(run_dir)
@@ -704,13 +744,18 @@ def open_run(args, ckpt):
                 run_dir = f"{base}_{k}"
             except OSError as e:
                 sys.exit(f"error: cannot make the run folder {os.path.abspath(run_dir)}: {e.strerror}")
-        writer = SummaryWriter(run_dir)
+    if args.track:  # before the SummaryWriter, which W&B syncs from; the W&B run is named as the folder
+        import wandb
+
+        name, entity = os.path.basename(run_dir), args.wandb_entity or None
+        wandb.init(project=args.wandb_project_name, entity=entity, name=name, config=vars(args), sync_tensorboard=True)
+    writer = SummaryWriter(run_dir, purge_step=ckpt["global_step"] if ckpt else None)
+    if not ckpt:
         writer.add_text(
             "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
         )
         return run_dir, writer
-    run_dir, step, path = (os.path.dirname(os.path.abspath(args.resume)), ckpt["global_step"], "")
-    writer, path = SummaryWriter(run_dir, purge_step=step), f"{run_dir}/eval.csv"
+    step, path = ckpt["global_step"], f"{run_dir}/eval.csv"
     with open(path, "a+", errors="replace") as f:
         f.seek(0)
         header, *lines = f.read().split("\n")
@@ -759,8 +804,8 @@ def load_actor(path: str, spec: EnvSpec, env_id: str, device):
 
 
 def resume_args(args):
-    """--resume CKPT: (the flags its run was started with, the checkpoint), else (args, None). --threads, --cuda and
-    a larger --total-timesteps may change (no schedule depends on the total); other flags given are ignored."""
+    """--resume CKPT: (the flags its run was started with, the checkpoint), else (args, None). --threads, --cuda, the
+    W&B flags and a larger --total-timesteps may change (no schedule depends on the total); others given are ignored."""
     if not args.resume:
         return args, None
     ckpt, script = read_saved(args.resume, "resume"), os.path.basename(__file__)
@@ -769,7 +814,8 @@ def resume_args(args):
     if ckpt["script"] != script:
         fail("resume", f"{args.resume} was written by {ckpt['script']}, not {script}")
     given = [t[2:].split("=")[0].replace("-", "_").removeprefix("no_") for t in sys.argv[1:] if t.startswith("--")]
-    own = ["resume", "threads", "cuda"] + ["total_timesteps"] * ("total_timesteps" in given)
+    own = ["resume", "threads", "cuda", "track", "wandb_project_name", "wandb_entity"]
+    own += ["total_timesteps"] * ("total_timesteps" in given)
     if "env_id" in given and args.env_id != ckpt["env_id"]:
         fail("resume", f"{args.resume} was written for --env-id {ckpt['env_id']}, not {args.env_id}")
     ignored = [
@@ -786,9 +832,12 @@ def resume_args(args):
 RENDER_KEYS = ("screen", "game_font", "viewer", "renderOn")  # pygame objects: rebuilt, never saved
 
 
-def env_state(env) -> bytes:
+def env_state(env) -> bytes | None:
     """Everything an env holds between steps (mpe2: the world, the step count, its RNG, the agent list)."""
-    return pickle.dumps(({k: v for k, v in env.unwrapped.__dict__.items() if k not in RENDER_KEYS}, env.agents))
+    try:
+        return pickle.dumps(({k: v for k, v in env.unwrapped.__dict__.items() if k not in RENDER_KEYS}, env.agents))
+    except Exception:  # a user's env that pickle cannot save (it holds a lock, a socket, ...): no state
+        return None
 
 
 def set_env_state(env, state: bytes):
@@ -822,7 +871,10 @@ def restore(ckpt: dict, learner, rb, envs, mechanisms: dict):
     rb.load_state_dict(ckpt["buffer"])
     rb.draws = ckpt["train_step"]  # one batch per training step
     for env, state in zip(envs, ckpt["envs"]):
-        set_env_state(env, state)
+        set_env_state(env, state) if state else None
+    if None in ckpt["envs"]:  # the training env starts a new episode, seeded as at the run's start
+        say("notice: the checkpoint holds no env state (the env cannot be pickled); the run goes on from a new episode")
+        ckpt |= {"obs": learner.spec.obs_array(envs[0].reset(seed=ckpt["args"]["seed"])[0]), "ep_return": 0.0}
     python, numpy, torch_cpu, cuda = ckpt["rng"]
     random.setstate(python), np.random.set_state(numpy), torch.set_rng_state(torch_cpu)
     if cuda is not None and torch.cuda.is_available():
