@@ -4,7 +4,7 @@ The two agents differ in sizes: the driver sees the goal's offset (2 numbers) an
 the throttle sees only the distance (1 number) and picks a speed in [0, 1]. They share the reward, minus the
 distance, each step; an episode ends at the goal (a termination) or after 50 steps (a truncation).
 
-    python matd3.py --env-id examples/two_agent_env.py:make_env --total-timesteps 20000 --eval-every 2000
+    python matd3.py --env-id examples/two_agent_env.py:make_env --total-timesteps 10000 --eval-every 1000
 """
 
 import numpy as np
