@@ -68,6 +68,7 @@ BAD_SPECS = [
     (f"{OWN_ENV}:nope", [], "own_env has no function nope"),
     (f"{OWN_ENV}:not_an_env", [], "returned a dict, not a PettingZoo ParallelEnv"),
     (f"{OWN_ENV}:make_discrete_env", [], "b has actions Discrete(3); needs Box actions"),
+    ("mpe2.simple_spread_v3:parallel_env", [], "needs Box actions"),  # mpe2's own default: discrete actions
     (f"{OWN_ENV}:make_unbounded_env", [], "c has actions Box(-inf, inf, (2,), float32); needs Box actions"),
     (f"{OWN_ENV}:make_unrendered_env", ["--capture-video"], "--capture-video needs an env that renders rgb_array"),
 ]
@@ -79,6 +80,14 @@ def test_a_bad_env_spec_is_one_line(script, tmp_path, monkeypatch):
         cwd = tmp_path / str(k)
         cwd.mkdir()
         check_message(run_main(script, ["--env-id", env_id, *TINY, *extra], cwd, monkeypatch), expected, cwd)
+
+
+def test_a_module_and_its_function(tmp_path):
+    """`module:FUNC`, the module importable from the script's folder; the run folder is named `module_FUNC__...`."""
+    folder = project(tmp_path / "p", "matd3.py")
+    run(folder, "matd3.py", ["--env-id", "own_env:make_env", *TINY, "--total-timesteps", "100", "--eval-every", "100"])
+    assert os.path.basename(run_dir(folder)).startswith("own_env_make_env__matd3__1__")
+    assert eval_csv(folder).splitlines()[1].startswith("100,")
 
 
 def test_an_agent_that_leaves_mid_episode_is_one_line(tmp_path):
