@@ -99,7 +99,7 @@ def test_report_numbers_match_hand_computation(tmp_path):
     assert "95% Student-t interval over seeds (n = 2 and 3)" in text
     assert "95% Welch t-interval of mean A - mean B" in text and f"(dof {dof_hand:.1f})" in text
     assert "percentile bootstrap over seeds" not in text  # no group has 10 runs
-    for fig in ("curves_team_return.png", "curves_paper_return.png", "aep_noise.png"):
+    for fig in ("curves_team_return.png", "curves_paper_return.png", "curves_raw_team_return.png", "aep_noise.png"):
         with open(tmp_path / "rep" / fig, "rb") as f:
             assert f.read(8) == b"\x89PNG\r\n\x1a\n"
 
@@ -486,3 +486,100 @@ def test_table10_form_puts_the_std_over_time_beside_the_paper(tmp_path):
     assert lines[2] == ("| simple_spread_v3 | matd3 | 3 | -121.00 +- 2.83 | s1 -115.00 +- 1.41, s2 -119.00 +- 2.83, "
                         "s3 -129.00 +- 4.24 | -73.76 +- 2.97 (T10) |")
     assert "final +- last-20% std" not in text[: text.index("## paper_return")]  # the paper's scale only
+
+
+# --- statistics that select nothing, or say what their selection adds (issue 58) ------------------------------
+
+def test_permutation_test_by_hand():
+    # 2 vs 2: the 6 splits of 1, 2, 3, 4 into two pairs differ in mean by 2, 1, 0, 0, 1, 2; the observed 2 twice
+    assert report.permutation_test([1.0, 2.0], [3.0, 4.0]) == (pytest.approx(2 / 6), 2, 6)
+    # 1 vs 3: the splits with A = 1, 2, 3, 10 differ by 1.5, 2.67, 1.33, 8; only the observed one reaches 8
+    assert report.permutation_test([10.0], [1.0, 2.0, 3.0]) == (0.25, 1, 4)
+    # groups apart: only the split and its mirror are as far apart, so 3 seeds a side cannot go below 0.10, 5 below 0.008
+    assert report.permutation_test([5.0, 6.0, 7.0], [1.0, 2.0, 3.0]) == (0.1, 2, 20)
+    assert report.permutation_test(np.arange(5.0) + 10, np.arange(5.0)) == (pytest.approx(2 / 252), 2, 252)
+    # a split and its mirror differ equally, though in floating point the recomputed sums may not (here by 1e-16)
+    assert report.permutation_test([0.1, 0.2], [0.3, 0.6]) == (pytest.approx(2 / 6), 2, 6)
+    p, hits, splits = report.permutation_test([1.0] * 4, [2.0] * 4, limit=50)  # 70 splits: over the limit
+    assert np.isnan(p) and (hits, splits) == (0, 70) and report.fmt_p((p, hits, splits)) == "n/a (70 splits)"
+
+
+def test_held_out_best_window_by_hand():
+    # 20 evaluations: the even-numbered ones (0, 2, ..., 18) are 0 but a 50 at evaluation 18, the odd-numbered ones
+    # 0, 1, ..., 9. Of the windows of 5 pairs only the last (evaluations 10-19) holds the 50: chosen 50 / 5 = 10,
+    # held out: the mean of its odd-numbered evaluations 5, 6, 7, 8, 9 = 7
+    values = np.zeros(20)
+    values[1::2], values[18] = np.arange(10), 50.0
+    assert report.held_out_window(values) == (10.0, 7.0) and report.held_out_best_smoothed(values) == 7.0
+    assert report.best_smoothed(values) == pytest.approx((50 + 5 + 6 + 7 + 8 + 9) / 10)  # chosen and scored on one set
+    # fewer than 10 evaluations: one window of all the pairs; an unpaired last evaluation is left out
+    assert report.held_out_window([1.0, 2.0, 3.0, 4.0, 100.0]) == (2.0, 3.0)
+    assert np.isnan(report.held_out_best_smoothed([1.0]))
+
+
+def test_held_out_best_window_is_not_flattered_by_noise():
+    """On pure noise (mean 0, std 1, 500 evaluations, 200 runs) the best smoothed value is far above the true 0, the
+    held-out one is not (its mean over 200 runs has a standard error of 1 / sqrt(5 * 200) = 0.03)."""
+    runs = np.random.default_rng(0).normal(size=(200, 500))
+    assert np.mean([report.best_smoothed(r) for r in runs]) > 0.6
+    assert abs(np.mean([report.held_out_best_smoothed(r) for r in runs])) < 0.15
+
+
+def test_permutation_p_held_out_table_and_questions_in_the_report(tmp_path):
+    env = "simple_spread_v3"
+    for seed, final in enumerate([-20.0, -21.0, -22.0], 1):
+        flat_run(tmp_path, env, "matd3_ahd", seed, final)
+    for seed, final in enumerate([-30.0, -31.0, -32.0], 1):
+        flat_run(tmp_path, env, "matd3", seed, final)
+    text = report_text(tmp_path)
+    assert text.index("Which statistic answers which question:") < text.index("## team_return")
+    assert "- final: how good is the policy at the end of training? The headline number" in text
+    # the permutation p stands after the older columns: vs matd3 2/20 (groups apart), vs maddpg nothing (no runs)
+    for metric in ("final", "best smoothed", "held-out best smoothed"):
+        assert improvement_rows(text, "team_return", metric)["matd3_ahd"][-2:] == ["0.100 (2/20)", ""], metric
+    assert "| vs matd3: A - B [95% CI] | vs maddpg: relative [95% CI] | vs maddpg: A - B [95% CI] | vs matd3: permutation p " in text
+    assert "(hits/splits shown; seeds 3 vs 3: 20 splits)" in text
+    # flat_run's 10 evaluations: 8 at final - 30, then final - 1, final + 1. Pairs (0, 1) ... (8, 9), one window of 5:
+    # chosen (even-numbered) 4 * -30 / 5 + (final - 1) / 5 = final - 24.2, held out (odd-numbered) final - 23.8
+    assert ("| simple_spread_v3 | matd3_ahd | 3 | -44.80 +- 1.00 | [-47.28, -42.32] | s1 -43.80, s2 -44.80, s3 -45.80 | "
+            "-0.40 (s1 -0.40, s2 -0.40, s3 -0.40) |") in text
+
+
+def test_curves_y_axis_follows_the_smoothed_means(tmp_path, monkeypatch):
+    """Runs that start at -250 and then live between -30 and -10: the y-axis spans the smoothed means (trailing 10)
+    from 10% of the run on, so neither the start nor single noisy evaluations stretch it; the raw view keeps all."""
+    env = "simple_speaker_listener_v4"
+    rng = np.random.default_rng(0)
+    for seed in (1, 2, 3):
+        fake_run(tmp_path, env, "matd3", seed, np.concatenate([[-250.0] * 5, -20 + 10 * rng.uniform(-1, 1, 195)]))
+    limits, original = {}, report.save
+
+    def spy(fig, path):
+        limits[os.path.basename(path)] = fig.axes[0].get_ylim()
+        original(fig, path)
+
+    monkeypatch.setattr(report, "save", spy)
+    report_text(tmp_path)
+    seeds = report.load_runs([str(tmp_path)])[(env, "matd3")]
+    means = np.mean([report.trailing_mean(s["team_return"], 10) for s in seeds], 0)[seeds[0]["steps"] >= 20_000]
+    pad = 0.1 * (means.max() - means.min())
+    assert limits["curves_team_return.png"] == pytest.approx((means.min() - pad, means.max() + pad))
+    assert -30 < limits["curves_team_return.png"][0] and limits["curves_team_return.png"][1] < -10
+    assert limits["curves_raw_team_return.png"][0] < -250
+
+
+@pytest.mark.parametrize("folder", ["paper_first", "paper_full"])
+def test_the_committed_reports_hold_what_the_code_computes(folder):
+    """Every row of the per-task and comparison tables that the code computes from a committed sweep (both return
+    scales) stands in its committed report.md: regenerating kept the numbers, and a change to the statistics
+    without regenerating the reports fails here."""
+    runs = report.load_runs([os.path.join(ROOT, "results", folder)])
+    with open(os.path.join(ROOT, "results", folder, "report", "report.md")) as f:
+        committed = set(f.read().splitlines())
+    rows = []
+    for scale in ("team_return", "paper_return"):
+        table = report.summarise(runs, scale)
+        for name in report.METRICS:
+            rows += [line for line in report.metric_table(table, name, scale) + report.improvement_table(table, scale, metric=name)
+                     if line.startswith("| simple_")]
+    assert len(rows) > 100 and [row for row in rows if row not in committed] == []

@@ -10,6 +10,7 @@ and hsp/size_cluster<k> (|C_k|), from which the same numbers follow with matd3_a
 hsp_batch_share_<env>_<label>_seed<k>.png (lowest seed), and a section with per-seed medians / extremes and
 the windows where a cluster under 1% of the data held over 20% of the batch.
 """
+import json
 import os
 import re
 import sys
@@ -27,6 +28,16 @@ HSP_DIAGNOSTICS = ("batch_share_max", "min_cluster_frac", "oversampling_max", "e
 SMALL_CLUSTER_FRAC = 0.01  # a window: some cluster under 1% of the stored transitions ...
 LARGE_SHARE = 0.2  # ... holds over 20% of the batch (P(C_k))
 HSP_WINDOWS_LISTED = 8  # per seed, the longest; the rest are counted
+
+
+def read_command(path):
+    """The run's command line from its flags.json ({"command": [...]}); [] if missing or unreadable."""
+    try:
+        with open(path) as f:
+            command = json.load(f).get("command", [])
+    except (OSError, ValueError, AttributeError):
+        return []
+    return [str(c) for c in command] if isinstance(command, list) else []
 
 
 def flag_value(command, name, default):
@@ -60,7 +71,7 @@ def hsp_series(run):
                 if re.fullmatch(r"priority_cluster\d+", t) and f"size_cluster{t[len('priority_cluster'):]}" in by_tag)
     if not ks and not any(name in by_tag for name in HSP_DIAGNOSTICS):
         return None
-    command = run.get("command", [])
+    command = read_command(os.path.join(run.get("dir", ""), "flags.json"))
     beta = flag_value(command, "hsp-size-exponent", 0.0)
     phi = flag_value(command, "hsp-phi", HSP_PHI_DEFAULT)
     steps = sorted(set().union(*(by_tag[f"priority_cluster{k}"] for k in ks),
