@@ -55,4 +55,4 @@ if __name__ == "__main__":
         print(f"{map_name:9s} step {step_s * 1e3:.3f} ms ({verdict} the {TARGET_S * 1e3:.1f} ms target)   "
               f"reset {reset_s * 1e3:.3f} ms ({resets} resets)")
     print("for scale: a training step of matd3.py on simple_spread_v3 takes about 14 ms on this project's VM "
-          "(73.7 env steps/s, README 'Speed')")
+          "(73.7 env steps/s, docs/speed.md)")

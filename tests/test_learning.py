@@ -1,6 +1,6 @@
 """One learning check per script: a short run beats the random policy on simple_speaker_listener_v4.
 
-Budget and margin were calibrated on seeds 1-5 (see README, "Tests"): 6000 steps, batch 128.
+Budget and margin were calibrated on seeds 1-5 (docs/usage.md, "Tests"): 6000 steps, batch 128.
 """
 import numpy as np
 import pytest

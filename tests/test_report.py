@@ -356,10 +356,10 @@ def test_ddu_interval_outside_table_3_gets_its_own_column(tmp_path):
 
 
 def test_nav_references_are_the_readme_table():
-    """The reference lines drawn beside the robot runs are the README's measured table, not a drifted copy."""
+    """The reference lines drawn beside the robot runs are docs/envs.md's measured table, not a drifted copy."""
     rows = {}
     names = {"empty": "multi_robot_nav", "obstacles": "multi_robot_nav_obstacles"}
-    with open(os.path.join(ROOT, "README.md")) as f:
+    with open(os.path.join(ROOT, "docs", "envs.md")) as f:
         for line in f:
             cells = [c.strip() for c in line.strip().strip("|").split("|")]
             if len(cells) == 6 and cells[0] in names and cells[2][:1].isdigit():

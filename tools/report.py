@@ -43,8 +43,8 @@ REFERENCES = {
     "simple_spread_v3": {"random": (-75.046, f"{RANDOM_SOURCE} (measure_random_reference)"),
                          "best": (-48.447, "MATD3 final mean over 3 seeds, results/paper_first (best algorithm there)")},
     "simple_spread_multigoal": {
-        "random": (-76.986, f"{RANDOM_SOURCE} (README, benchmarks/multigoal_reference.py)"),
-        "best": (-38.68, "scripted policy, agent i steers to landmark i (README, benchmarks/multigoal_reference.py)")},
+        "random": (-76.986, f"{RANDOM_SOURCE} (docs/envs.md, benchmarks/multigoal_reference.py)"),
+        "best": (-38.68, "scripted policy, agent i steers to landmark i (docs/envs.md, benchmarks/multigoal_reference.py)")},
 }
 # Wang et al. 2025, on the paper_return scale, beside the metric of ours that has the same form (the minus signs
 # the text lost in Tables 6 and 10 restored). "best smoothed": Table 9 (MATD3_AHD, MATD3, MADDPG: "average maximum
@@ -88,7 +88,7 @@ PAPER_HEADER = {"final": "paper, mean +- std (Table 10)", "best smoothed": "pape
 
 # The robot tasks' episode metrics (multi_robot_nav.py, eval.csv columns); what each can be (a t-interval of 3 seeds
 # near a bound would pass it: the report cuts it there; arrivals of 3 robots); and the reference policies of
-# benchmarks/nav_reference.py (`--episodes 200 --seed 0`, 3 robots, 24 beams, 200 steps; the README's table).
+# benchmarks/nav_reference.py (`--episodes 200 --seed 0`, 3 robots, 24 beams, 200 steps; docs/envs.md's table).
 EPISODE_METRICS = ("success_rate", "collision_rate", "arrivals")
 METRIC_RANGE = {"success_rate": (0.0, 1.0), "collision_rate": (0.0, 1.0), "arrivals": (0.0, 3.0)}
 NAV_REFERENCES = {
