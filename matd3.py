@@ -340,7 +340,7 @@ def main(args) -> None:
         learner.target_actor.load_state_dict(learner.actor.state_dict())
     obs_np = spec.obs_array(env.reset(seed=args.seed)[0])
     mechanisms = {}  # what a checkpoint saves besides the learner and the buffer (none in MATD3)
-    start_step, updates, ep_return = (0, 0, 0.0)  # updates: critic updates so far, the paper's t
+    start_step, updates, ep_return = 0, 0, 0.0  # updates: critic updates so far, the paper's t
     if ckpt:
         read_saved(args.resume, "resume", spec, args.env_id)  # a checkpoint of this task
         restore(ckpt, learner, rb, (env, eval_env), mechanisms)
@@ -354,7 +354,7 @@ def main(args) -> None:
         save_checkpoint(f"{run_dir}/checkpoint.pt", state | {"elapsed": time.time() - clock["start"]})
         return f"{run_dir}/checkpoint.pt"
 
-    stop, act_mask, global_step, error = (StopFlag(), spec.act_mask.to(device), start_step, None)
+    stop, act_mask, global_step, error = StopFlag(), spec.act_mask.to(device), start_step, None
     try:
         for global_step in range(start_step, args.total_timesteps):
             # act: the policy plus Gaussian noise (Table 1, step 5), clipped to the action box (section 1)
@@ -375,7 +375,7 @@ def main(args) -> None:
             obs_np = next_obs_np
             if not env.agents:
                 writer.add_scalar("charts/episodic_return", ep_return, global_step)
-                for key, value in infos[spec.agents[0]].get("episode_metrics", {}).items():  # e.g. success_rate
+                for key, value in infos.get(spec.agents[0], {}).get("episode_metrics", {}).items():  # e.g. success_rate
                     writer.add_scalar(f"charts/{key}", value, global_step)
                 obs_np, ep_return = spec.obs_array(env.reset()[0]), 0.0
 
