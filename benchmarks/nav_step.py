@@ -54,5 +54,5 @@ if __name__ == "__main__":
         verdict = "under" if step_s < TARGET_S else "OVER"
         print(f"{map_name:9s} step {step_s * 1e3:.3f} ms ({verdict} the {TARGET_S * 1e3:.1f} ms target)   "
               f"reset {reset_s * 1e3:.3f} ms ({resets} resets)")
-    print("for scale: a training step of matd3.py on simple_spread_v3 takes about 14 ms on this project's VM "
+    print("for scale: a training step of matd3.py on simple_spread_v3 takes about 14 ms on a 2-core Intel Xeon @ 2.00GHz "
           "(73.7 env steps/s, docs/speed.md)")
