@@ -99,7 +99,7 @@ def test_report_numbers_match_hand_computation(tmp_path):
     assert "95% Student-t interval over seeds (n = 2 and 3)" in text
     assert "95% Welch t-interval of mean A - mean B" in text and f"(dof {dof_hand:.1f})" in text
     assert "percentile bootstrap over seeds" not in text  # no group has 10 runs
-    for fig in ("curves_team_return.png", "curves_paper_return.png", "aep_noise.png"):
+    for fig in ("curves_team_return.png", "curves_paper_return.png", "curves_raw_team_return.png", "aep_noise.png"):
         with open(tmp_path / "rep" / fig, "rb") as f:
             assert f.read(8) == b"\x89PNG\r\n\x1a\n"
 
@@ -199,127 +199,6 @@ def test_random_reference_reproduces_its_procedure():
 def test_report_without_runs_is_a_clear_error(tmp_path):
     with pytest.raises(SystemExit, match="no finished runs"):
         report.write_report([str(tmp_path)], str(tmp_path / "rep"))
-
-
-# --- HSP: what the clustered sampling does to the batch (issue 10) ------------------------------
-
-def test_hsp_recomputation_matches_matd3_ahd():
-    """report's P(C_k) and diagnostics, from what the logs hold (mean priority, size), against the training
-    script's own functions (from priority sums), on random clusters, some empty, BETA 0 and 1."""
-    import matd3_ahd
-
-    rng = np.random.default_rng(0)
-    for beta in (0.0, 1.0):
-        for trial in range(200):
-            k = int(rng.integers(1, 9))
-            counts = rng.integers(0, 5000, k) * (rng.random(k) > 0.2)
-            counts[rng.integers(k)] = max(1, counts.max())  # at least one cluster is filled
-            if trial % 3 == 0:
-                counts[rng.integers(k)] = int(rng.integers(1, 4))  # a tiny cluster
-            mean_priority = np.where(counts > 0, rng.exponential(1.0, k) * 10.0 ** rng.uniform(-3, 1, k) + 1e-6, 0.0)
-            phi = float(rng.choice([0.4, rng.uniform(0, 1)]))
-            p_ref = matd3_ahd.hsp_cluster_probs(mean_priority * counts, counts, beta)
-            ref = matd3_ahd.hsp_sampling_diagnostics(p_ref, counts, phi)
-            p = report.hsp_shares(mean_priority, counts, beta)
-            np.testing.assert_allclose(p, p_ref, rtol=1e-12, atol=1e-15)
-            got = report.hsp_diagnostics(p, counts, phi)
-            assert got.keys() == ref.keys() == set(report.HSP_DIAGNOSTICS)
-            for name in ref:
-                assert got[name] == pytest.approx(ref[name], rel=1e-10), (beta, trial, name)
-
-
-def test_flag_values_from_the_command_line():
-    cmd = ["matd3_ahd.py", "--hsp-phi", "0.6", "--hsp_size_exponent=1", "--seed", "1"]
-    assert report.flag_value(cmd, "hsp-phi", 0.4) == 0.6
-    assert report.flag_value(cmd, "hsp-size-exponent", 0.0) == 1.0
-    assert report.flag_value(["matd3_ahd.py"], "hsp-phi", 0.4) == 0.4
-
-
-def hsp_rows(sizes_at, priorities_at, extra=()):
-    """mechanisms.csv rows with hsp/priority_cluster<k> and hsp/size_cluster<k> at every step of sizes_at."""
-    rows = []
-    for step, sizes in sizes_at.items():
-        for k, (size, pr) in enumerate(zip(sizes, priorities_at[step])):
-            rows += [(step, f"hsp/priority_cluster{k}", pr), (step, f"hsp/size_cluster{k}", size)]
-        rows.append((step, "hsp/is_weight_mean", 0.9))
-    return rows + [(step, tag, v) for step, tag, v in extra]
-
-
-def test_hsp_section_and_figures_on_a_synthetic_sweep(tmp_path):
-    env = "simple_spread_v3"
-    normal, tiny = [140] * 7 + [20], [142] * 6 + [143, 5]  # N = 1000 both; tiny: cluster 7 holds 0.5%
-    planted = (800, 900, 1000, 1100)
-    steps = range(100, 2001, 100)
-    sizes = {t: ([1000] + [0] * 7 if t == 100 else tiny if t in planted else normal) for t in steps}
-    prios = {t: ([1.0] * 7 + [3.0] if t in planted else [1.0] * 8) for t in steps}  # step 100: before the first fit
-    fake_run(tmp_path, env, "matd3_ahd", 1, [-50.0] * 5, mech=hsp_rows(sizes, prios), command=["matd3_ahd.py"])
-    # seed 2 logged hsp/batch_share_max itself (matd3_ahd.py since issue 10): that value wins over the recomputation
-    plain = {t: normal for t in steps}
-    logged = [(t, "hsp/batch_share_max", 0.425) for t in steps]
-    fake_run(tmp_path, env, "matd3_ahd", 2, [-50.0] * 5, mech=hsp_rows(plain, {t: [1.0] * 8 for t in steps}, logged))
-    fake_run(tmp_path, env, "matd3_beta1", 1, [-50.0] * 5, mech=hsp_rows(sizes, prios),
-             command=["matd3_ahd.py", "--hsp-size-exponent", "1", "--hsp-phi", "0.5"])
-    fake_run(tmp_path, env, "matd3", 1, [-55.0] * 5)  # no HSP
-
-    runs = report.load_runs([str(tmp_path)])
-    s1 = report.hsp_series(runs[(env, "matd3_ahd")][0])
-    assert report.hsp_series(runs[(env, "matd3")][0]) is None
-    np.testing.assert_array_equal(s1["steps"], list(steps))
-    assert not s1["fitted"][0] and s1["fitted"][1:].all()  # the one-cluster step before the first fit is left out
-    i = list(steps).index(800)
-    np.testing.assert_allclose(s1["shares"][i], [0.1] * 7 + [0.3])  # Eq. 9: 3 / (7 + 3) whatever the size
-    np.testing.assert_allclose(s1["shares"][i + 4], [0.125] * 8)
-    np.testing.assert_allclose(s1["size_frac"][i], np.array(tiny) / 1000)
-    # the diagnostics by hand at a planted step, N = 1000
-    d = {name: s1["diag"][name][i] for name in report.HSP_DIAGNOSTICS}
-    assert d["batch_share_max"] == pytest.approx(0.3) and d["min_cluster_frac"] == pytest.approx(0.005)
-    assert d["oversampling_max"] == pytest.approx(1000 * 0.3 / 5)
-    p_t = np.repeat([0.1 / 142] * 6 + [0.1 / 143, 0.3 / 5], tiny)  # P(t_i) of every stored transition
-    assert d["ess_frac"] == pytest.approx(p_t.sum() ** 2 / (1000 * (p_t**2).sum()))
-    w = (1000 * p_t) ** -0.4
-    q = p_t * w / w.max()
-    assert d["ess_frac_is"] == pytest.approx(q.sum() ** 2 / (1000 * (q**2).sum()))
-    assert s1["source"]["batch_share_max"] == "recomputed"
-    # BETA 1 from flags.json: P(C_k) ~ |C_k| * priority, so the tiny cluster gets 3 * 5 / (6 * 142 + 143 + 15)
-    b1 = report.hsp_series(runs[(env, "matd3_beta1")][0])
-    assert b1["beta"] == 1.0 and b1["phi"] == 0.5
-    assert b1["shares"][i][7] == pytest.approx(15 / 1010)
-    assert report.small_cluster_windows(b1) == []
-    s2 = report.hsp_series(runs[(env, "matd3_ahd")][1])
-    assert s2["source"]["batch_share_max"] == "logged" and s2["source"]["ess_frac"] == "recomputed"
-    np.testing.assert_allclose(s2["diag"]["batch_share_max"], 0.425)
-    windows = report.small_cluster_windows(s1)
-    assert windows == [{"start": 800, "end": 1100, "logs": 4, "share": pytest.approx(0.3), "frac": pytest.approx(0.005)}]
-    summary = report.hsp_summary(s1)  # 19 fitted steps, 4 of them planted
-    assert summary["batch_share_max: max"] == pytest.approx(0.3) and summary["batch_share_max: median"] == pytest.approx(0.125)
-    assert summary["min_cluster_frac: min"] == pytest.approx(0.005) and summary["oversampling_max: max"] == pytest.approx(60)
-    assert summary["ess_frac: median"] == pytest.approx(1 / 1.5625)  # 1 / (N sum_k P_k^2 / |C_k|), all P_k = 1/8
-
-    text = report_text(tmp_path)
-    section = text[text.index("## HSP: what the clustered sampling does to the batch"):]
-    assert "### simple_spread_v3 / matd3_ahd" in section and "### simple_spread_v3 / matd3_beta1" in section
-    assert "/ matd3\n" not in section  # the run without HSP has no table
-    assert f"| batch_share_max: median | {report.fmt_g((0.125 + 0.425) / 2)} | 0.125 | 0.425 |" in section
-    assert "| batch_share_max: max | " in section and "| ess_frac_is: min | " in section
-    assert ("- seed1: 1 window, 4 of 19 logged steps (21.1%): steps 800-1100 (4 logs; up to 0.30 of the batch, "
-            "cluster of 0.50% of the data)") in section
-    assert "- seed2: none" in section
-    # where the seeds' numbers come from different places, the note says which seed's come from where
-    assert ("Diagnostics: recomputed from hsp/priority_cluster<k> and hsp/size_cluster<k> (the run logged none): seed1; "
-            "logged where the run logged them, else recomputed: seed2; BETA") in section
-    assert "Diagnostics: recomputed from hsp/priority_cluster<k> and hsp/size_cluster<k> (the run logged none); BETA" in section
-    assert "BETA (--hsp-size-exponent) 1, phi 0.5" in section and "How each number is computed." in section
-    for fig in ("hsp_diagnostics.png", f"hsp_batch_share_{env}_matd3_ahd_seed1.png", f"hsp_batch_share_{env}_matd3_beta1_seed1.png"):
-        assert f"]({fig})" in section
-        with open(tmp_path / "rep" / fig, "rb") as f:
-            assert f.read(8) == b"\x89PNG\r\n\x1a\n"
-    assert not (tmp_path / "rep" / f"hsp_batch_share_{env}_matd3_ahd_seed2.png").exists()  # the lowest seed only
-
-
-def test_no_hsp_section_without_hsp_data(tmp_path):
-    flat_run(tmp_path, "simple_spread_v3", "matd3", 1, -50.0)
-    text = report_text(tmp_path)
-    assert "## HSP" not in text and not (tmp_path / "rep" / "hsp_diagnostics.png").exists()
 
 
 # every paper cell by hand, from the text of Tables 6-10 (minus signs of Tables 6 and 10 restored)
@@ -477,10 +356,10 @@ def test_ddu_interval_outside_table_3_gets_its_own_column(tmp_path):
 
 
 def test_nav_references_are_the_readme_table():
-    """The reference lines drawn beside the robot runs are the README's measured table, not a drifted copy."""
+    """The reference lines drawn beside the robot runs are docs/envs.md's measured table, not a drifted copy."""
     rows = {}
     names = {"empty": "multi_robot_nav", "obstacles": "multi_robot_nav_obstacles"}
-    with open(os.path.join(ROOT, "README.md")) as f:
+    with open(os.path.join(ROOT, "docs", "envs.md")) as f:
         for line in f:
             cells = [c.strip() for c in line.strip().strip("|").split("|")]
             if len(cells) == 6 and cells[0] in names and cells[2][:1].isdigit():
@@ -607,3 +486,100 @@ def test_table10_form_puts_the_std_over_time_beside_the_paper(tmp_path):
     assert lines[2] == ("| simple_spread_v3 | matd3 | 3 | -121.00 +- 2.83 | s1 -115.00 +- 1.41, s2 -119.00 +- 2.83, "
                         "s3 -129.00 +- 4.24 | -73.76 +- 2.97 (T10) |")
     assert "final +- last-20% std" not in text[: text.index("## paper_return")]  # the paper's scale only
+
+
+# --- statistics that select nothing, or say what their selection adds (issue 58) ------------------------------
+
+def test_permutation_test_by_hand():
+    # 2 vs 2: the 6 splits of 1, 2, 3, 4 into two pairs differ in mean by 2, 1, 0, 0, 1, 2; the observed 2 twice
+    assert report.permutation_test([1.0, 2.0], [3.0, 4.0]) == (pytest.approx(2 / 6), 2, 6)
+    # 1 vs 3: the splits with A = 1, 2, 3, 10 differ by 1.5, 2.67, 1.33, 8; only the observed one reaches 8
+    assert report.permutation_test([10.0], [1.0, 2.0, 3.0]) == (0.25, 1, 4)
+    # groups apart: only the split and its mirror are as far apart, so 3 seeds a side cannot go below 0.10, 5 below 0.008
+    assert report.permutation_test([5.0, 6.0, 7.0], [1.0, 2.0, 3.0]) == (0.1, 2, 20)
+    assert report.permutation_test(np.arange(5.0) + 10, np.arange(5.0)) == (pytest.approx(2 / 252), 2, 252)
+    # a split and its mirror differ equally, though in floating point the recomputed sums may not (here by 1e-16)
+    assert report.permutation_test([0.1, 0.2], [0.3, 0.6]) == (pytest.approx(2 / 6), 2, 6)
+    p, hits, splits = report.permutation_test([1.0] * 4, [2.0] * 4, limit=50)  # 70 splits: over the limit
+    assert np.isnan(p) and (hits, splits) == (0, 70) and report.fmt_p((p, hits, splits)) == "n/a (70 splits)"
+
+
+def test_held_out_best_window_by_hand():
+    # 20 evaluations: the even-numbered ones (0, 2, ..., 18) are 0 but a 50 at evaluation 18, the odd-numbered ones
+    # 0, 1, ..., 9. Of the windows of 5 pairs only the last (evaluations 10-19) holds the 50: chosen 50 / 5 = 10,
+    # held out: the mean of its odd-numbered evaluations 5, 6, 7, 8, 9 = 7
+    values = np.zeros(20)
+    values[1::2], values[18] = np.arange(10), 50.0
+    assert report.held_out_window(values) == (10.0, 7.0) and report.held_out_best_smoothed(values) == 7.0
+    assert report.best_smoothed(values) == pytest.approx((50 + 5 + 6 + 7 + 8 + 9) / 10)  # chosen and scored on one set
+    # fewer than 10 evaluations: one window of all the pairs; an unpaired last evaluation is left out
+    assert report.held_out_window([1.0, 2.0, 3.0, 4.0, 100.0]) == (2.0, 3.0)
+    assert np.isnan(report.held_out_best_smoothed([1.0]))
+
+
+def test_held_out_best_window_is_not_flattered_by_noise():
+    """On pure noise (mean 0, std 1, 500 evaluations, 200 runs) the best smoothed value is far above the true 0, the
+    held-out one is not (its mean over 200 runs has a standard error of 1 / sqrt(5 * 200) = 0.03)."""
+    runs = np.random.default_rng(0).normal(size=(200, 500))
+    assert np.mean([report.best_smoothed(r) for r in runs]) > 0.6
+    assert abs(np.mean([report.held_out_best_smoothed(r) for r in runs])) < 0.15
+
+
+def test_permutation_p_held_out_table_and_questions_in_the_report(tmp_path):
+    env = "simple_spread_v3"
+    for seed, final in enumerate([-20.0, -21.0, -22.0], 1):
+        flat_run(tmp_path, env, "matd3_ahd", seed, final)
+    for seed, final in enumerate([-30.0, -31.0, -32.0], 1):
+        flat_run(tmp_path, env, "matd3", seed, final)
+    text = report_text(tmp_path)
+    assert text.index("Which statistic answers which question:") < text.index("## team_return")
+    assert "- final: how good is the policy at the end of training? The headline number" in text
+    # the permutation p stands after the older columns: vs matd3 2/20 (groups apart), vs maddpg nothing (no runs)
+    for metric in ("final", "best smoothed", "held-out best smoothed"):
+        assert improvement_rows(text, "team_return", metric)["matd3_ahd"][-2:] == ["0.100 (2/20)", ""], metric
+    assert "| vs matd3: A - B [95% CI] | vs maddpg: relative [95% CI] | vs maddpg: A - B [95% CI] | vs matd3: permutation p " in text
+    assert "(hits/splits shown; seeds 3 vs 3: 20 splits)" in text
+    # flat_run's 10 evaluations: 8 at final - 30, then final - 1, final + 1. Pairs (0, 1) ... (8, 9), one window of 5:
+    # chosen (even-numbered) 4 * -30 / 5 + (final - 1) / 5 = final - 24.2, held out (odd-numbered) final - 23.8
+    assert ("| simple_spread_v3 | matd3_ahd | 3 | -44.80 +- 1.00 | [-47.28, -42.32] | s1 -43.80, s2 -44.80, s3 -45.80 | "
+            "-0.40 (s1 -0.40, s2 -0.40, s3 -0.40) |") in text
+
+
+def test_curves_y_axis_follows_the_smoothed_means(tmp_path, monkeypatch):
+    """Runs that start at -250 and then live between -30 and -10: the y-axis spans the smoothed means (trailing 10)
+    from 10% of the run on, so neither the start nor single noisy evaluations stretch it; the raw view keeps all."""
+    env = "simple_speaker_listener_v4"
+    rng = np.random.default_rng(0)
+    for seed in (1, 2, 3):
+        fake_run(tmp_path, env, "matd3", seed, np.concatenate([[-250.0] * 5, -20 + 10 * rng.uniform(-1, 1, 195)]))
+    limits, original = {}, report.save
+
+    def spy(fig, path):
+        limits[os.path.basename(path)] = fig.axes[0].get_ylim()
+        original(fig, path)
+
+    monkeypatch.setattr(report, "save", spy)
+    report_text(tmp_path)
+    seeds = report.load_runs([str(tmp_path)])[(env, "matd3")]
+    means = np.mean([report.trailing_mean(s["team_return"], 10) for s in seeds], 0)[seeds[0]["steps"] >= 20_000]
+    pad = 0.1 * (means.max() - means.min())
+    assert limits["curves_team_return.png"] == pytest.approx((means.min() - pad, means.max() + pad))
+    assert -30 < limits["curves_team_return.png"][0] and limits["curves_team_return.png"][1] < -10
+    assert limits["curves_raw_team_return.png"][0] < -250
+
+
+@pytest.mark.parametrize("folder", ["paper_first", "paper_full"])
+def test_the_committed_reports_hold_what_the_code_computes(folder):
+    """Every row of the per-task and comparison tables that the code computes from a committed sweep (both return
+    scales) stands in its committed report.md: regenerating kept the numbers, and a change to the statistics
+    without regenerating the reports fails here."""
+    runs = report.load_runs([os.path.join(ROOT, "results", folder)])
+    with open(os.path.join(ROOT, "results", folder, "report", "report.md")) as f:
+        committed = set(f.read().splitlines())
+    rows = []
+    for scale in ("team_return", "paper_return"):
+        table = report.summarise(runs, scale)
+        for name in report.METRICS:
+            rows += [line for line in report.metric_table(table, name, scale) + report.improvement_table(table, scale, metric=name)
+                     if line.startswith("| simple_")]
+    assert len(rows) > 100 and [row for row in rows if row not in committed] == []
