@@ -102,7 +102,6 @@ flags, step count, last scan and the Generator. `env.unwrapped` is the env itsel
 `env.unwrapped.__dict__` and later putting it back with `__dict__.update` restores an episode
 exactly, which is how the scripts save checkpoints.
 """
-
 import math
 
 import numpy as np
@@ -170,23 +169,11 @@ def cast_rays(origins, angles, circles, radii, skip=None):
 
 
 class MultiRobotNavEnv(ParallelEnv):
-    metadata = {
-        "name": "multi_robot_nav",
-        "render_modes": ["rgb_array"],
-        "is_parallelizable": True,
-        "render_fps": int(round(1 / DT)),
-    }
+    metadata = {"name": "multi_robot_nav", "render_modes": ["rgb_array"], "is_parallelizable": True,
+                "render_fps": int(round(1 / DT))}
 
-    def __init__(
-        self,
-        map_name="empty",
-        n_robots=3,
-        n_beams=24,
-        max_steps=200,
-        render_mode=None,
-        continuous_actions=True,
-        **ignored,
-    ):
+    def __init__(self, map_name="empty", n_robots=3, n_beams=24, max_steps=200, render_mode=None,
+                 continuous_actions=True, **ignored):
         if map_name not in MAP_NAMES:
             raise ValueError(f"multi_robot_nav: map_name must be one of {', '.join(MAP_NAMES)}, got {map_name!r}")
         n_robots = _check_int("n_robots", n_robots, 1)
@@ -210,10 +197,8 @@ class MultiRobotNavEnv(ParallelEnv):
         obs_low = np.concatenate([np.zeros(n_beams), [0.0, -1.0, -1.0, 0.0, -1.0]]).astype(np.float32)
         obs_high = np.ones(n_beams + 5, dtype=np.float32)
         self.observation_spaces = {a: spaces.Box(obs_low, obs_high, dtype=np.float32) for a in self.possible_agents}
-        self.action_spaces = {
-            a: spaces.Box(self.act_low.astype(np.float32), self.act_high.astype(np.float32), dtype=np.float32)
-            for a in self.possible_agents
-        }
+        self.action_spaces = {a: spaces.Box(self.act_low.astype(np.float32), self.act_high.astype(np.float32),
+                                            dtype=np.float32) for a in self.possible_agents}
         self.np_random = None
         # episode state (filled by reset)
         self.pos = np.zeros((n_robots, 2))
@@ -261,19 +246,15 @@ class MultiRobotNavEnv(ParallelEnv):
             else:
                 for i in range(self.n_robots):
                     rules = [(q, GOAL_SEPARATION) for q in goals]
-                    rules += [
-                        (q, GOAL_FROM_OWN_START if j == i else GOAL_FROM_OTHER_STARTS) for j, q in enumerate(starts)
-                    ]
+                    rules += [(q, GOAL_FROM_OWN_START if j == i else GOAL_FROM_OTHER_STARTS) for j, q in enumerate(starts)]
                     g = self._sample_point(rng, rules)
                     if g is None:
                         break
                     goals.append(g)
                 else:
                     return np.array(starts), np.array(goals), rng.uniform(-np.pi, np.pi, self.n_robots)
-        raise RuntimeError(
-            f"multi_robot_nav: could not place {self.n_robots} robots and goals on map "
-            f"{self.map_name!r} with the required clearances"
-        )
+        raise RuntimeError(f"multi_robot_nav: could not place {self.n_robots} robots and goals on map "
+                           f"{self.map_name!r} with the required clearances")
 
     def reset(self, seed=None, options=None):
         if seed is not None or self.np_random is None:
@@ -293,14 +274,12 @@ class MultiRobotNavEnv(ParallelEnv):
         """Lidar ranges [R, B] (metres, clamped to [0.12, 3.5]) and, per robot, whether its disc overlaps a
         wall, a pillar or another robot's disc, at the current poses."""
         circles = np.concatenate([self.pillars, self.pos])
-        t, d2 = cast_rays(
-            self.pos, self.theta[:, None] + self.beam_offsets, circles, self.circle_radii, self.self_index
-        )
+        t, d2 = cast_rays(self.pos, self.theta[:, None] + self.beam_offsets, circles, self.circle_radii,
+                          self.self_index)
         n_p = len(self.pillars)
         d2[np.arange(self.n_robots), self.self_index] = np.inf
-        touch = np.concatenate(
-            [np.full(n_p, (ROBOT_RADIUS + PILLAR_RADIUS) ** 2), np.full(self.n_robots, (2 * ROBOT_RADIUS) ** 2)]
-        )
+        touch = np.concatenate([np.full(n_p, (ROBOT_RADIUS + PILLAR_RADIUS) ** 2),
+                                np.full(self.n_robots, (2 * ROBOT_RADIUS) ** 2)])
         hit = (np.abs(self.pos) > ARENA_HALF - ROBOT_RADIUS).any(axis=1) | (d2 < touch).any(axis=1)
         return np.clip(t, LIDAR_MIN, LIDAR_MAX), hit
 
@@ -371,12 +350,9 @@ class MultiRobotNavEnv(ParallelEnv):
         terms = dict.fromkeys(agents, terminated)
         truncs = dict.fromkeys(agents, truncated)
         if terminated or truncated:
-            m = {
-                "success_rate": float(self.arrived.all() and not self.collided.any()),
-                "collision_rate": float(self.collided.any()),
-                "arrivals": float(self.arrived.sum()),
-                "steps": float(self.steps),
-            }
+            m = {"success_rate": float(self.arrived.all() and not self.collided.any()),
+                 "collision_rate": float(self.collided.any()),
+                 "arrivals": float(self.arrived.sum()), "steps": float(self.steps)}
             infos = {a: {"episode_metrics": dict(m)} for a in agents}
             self.agents = []
         else:
@@ -417,14 +393,8 @@ class MultiRobotNavEnv(ParallelEnv):
         for i in range(self.n_robots):
             col = colours[i % len(colours)]
             disc(draw, self.goals[i], ARRIVAL_RADIUS, outline=col, width=3)
-            disc(
-                draw,
-                self.pos[i],
-                ROBOT_RADIUS,
-                fill=col,
-                outline=(0, 0, 0) if not self.collided[i] else (255, 0, 0),
-                width=2,
-            )
+            disc(draw, self.pos[i], ROBOT_RADIUS, fill=col, outline=(0, 0, 0) if not self.collided[i] else (255, 0, 0),
+                 width=2)
             tip = self.pos[i] + ROBOT_RADIUS * np.array([math.cos(self.theta[i]), math.sin(self.theta[i])])
             draw.line([px(self.pos[i]), px(tip)], fill=(0, 0, 0), width=3)
         return np.asarray(img, dtype=np.uint8).copy()
@@ -433,16 +403,8 @@ class MultiRobotNavEnv(ParallelEnv):
         pass
 
 
-def parallel_env(
-    map_name="empty", n_robots=3, n_beams=24, max_steps=200, render_mode=None, continuous_actions=True, **ignored
-):
+def parallel_env(map_name="empty", n_robots=3, n_beams=24, max_steps=200, render_mode=None,
+                 continuous_actions=True, **ignored):
     """The multi-robot navigation ParallelEnv (see the module docstring for its definition)."""
-    return MultiRobotNavEnv(
-        map_name=map_name,
-        n_robots=n_robots,
-        n_beams=n_beams,
-        max_steps=max_steps,
-        render_mode=render_mode,
-        continuous_actions=continuous_actions,
-        **ignored,
-    )
+    return MultiRobotNavEnv(map_name=map_name, n_robots=n_robots, n_beams=n_beams, max_steps=max_steps,
+                            render_mode=render_mode, continuous_actions=continuous_actions, **ignored)

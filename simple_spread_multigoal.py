@@ -14,7 +14,6 @@ captures so far (`"step_captures"`: this step's), and `"episode_metrics"` holds 
 
 Built on mpe2's own pieces (the simple_spread scenario, SimpleEnv, the parallel wrapper).
 """
-
 import numpy as np
 from gymnasium.utils import EzPickle
 from mpe2._mpe_utils.simple_env import make_env
@@ -34,23 +33,11 @@ class raw_env(spread_raw_env):
         capture_bonus: float = 1.0,
     ):
         assert capture_radius >= 0, "capture_radius must be >= 0"
-        super().__init__(
-            N=N,
-            local_ratio=local_ratio,
-            max_cycles=max_cycles,
-            continuous_actions=continuous_actions,
-            render_mode=render_mode,
-        )
-        EzPickle.__init__(
-            self,
-            N=N,
-            local_ratio=local_ratio,
-            max_cycles=max_cycles,
-            continuous_actions=continuous_actions,
-            render_mode=render_mode,
-            capture_radius=capture_radius,
-            capture_bonus=capture_bonus,
-        )
+        super().__init__(N=N, local_ratio=local_ratio, max_cycles=max_cycles,
+                         continuous_actions=continuous_actions, render_mode=render_mode)
+        EzPickle.__init__(self, N=N, local_ratio=local_ratio, max_cycles=max_cycles,
+                          continuous_actions=continuous_actions, render_mode=render_mode,
+                          capture_radius=capture_radius, capture_bonus=capture_bonus)
         self.capture_radius, self.capture_bonus = capture_radius, capture_bonus
         self.episode_captures = 0
         self.metadata["name"] = "simple_spread_multigoal"
@@ -64,11 +51,8 @@ class raw_env(spread_raw_env):
     def captured_landmarks(self):
         """Landmarks within capture_radius of at least one agent (checked before any respawn)."""
         agents = np.array([a.state.p_pos for a in self.world.agents])
-        return [
-            lm
-            for lm in self.world.landmarks
-            if np.linalg.norm(agents - lm.state.p_pos, axis=1).min() < self.capture_radius
-        ]
+        return [lm for lm in self.world.landmarks
+                if np.linalg.norm(agents - lm.state.p_pos, axis=1).min() < self.capture_radius]
 
     def _execute_world_step(self):
         super()._execute_world_step()  # physics and simple_spread's rewards
@@ -78,11 +62,8 @@ class raw_env(spread_raw_env):
         self.episode_captures += len(captured)
         for agent in self.world.agents:
             self.rewards[agent.name] += self.capture_bonus * len(captured)
-            self.infos[agent.name] = {
-                "captures": self.episode_captures,
-                "step_captures": len(captured),
-                "episode_metrics": {"captures": float(self.episode_captures)},
-            }
+            self.infos[agent.name] = {"captures": self.episode_captures, "step_captures": len(captured),
+                                      "episode_metrics": {"captures": float(self.episode_captures)}}
 
 
 env = make_env(raw_env)
