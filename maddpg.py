@@ -944,6 +944,8 @@ def end_run(error, args, stop, step, save, run_dir, writer, actor, spec, envs, c
         torch.save(model_record(actor, spec, args), f"{run_dir}/{args.exp_name}.cleanrl_model")
         say(f"model saved to {run_dir}/{args.exp_name}.cleanrl_model")
     writer.close()
+    if args.track:  # W&B's run ends with the writer's last events
+        sys.modules["wandb"].finish()
     [env.close() for env in envs]
     if error is not None:
         raise error
