@@ -226,3 +226,16 @@ def test_the_stage_1_and_2_runs_named_identical_are_and_no_others():
             first, full = (first_evaluations(f"results/{s}", env_id, label, 1) for s in ("paper_first", "paper_full"))
             assert (first == full) == ((env_id, label) in named), (env_id, label)
             assert first[1].split(",")[0] == full[1].split(",")[0] == "1000"  # same evaluation steps
+
+
+def test_the_readme_script_table_gives_each_scripts_lines_and_update():
+    """The README's table of the three scripts: each one's `wc -l` and the method where its update starts."""
+    with open(os.path.join(ROOT, "README.md")) as f:
+        rows = [line.split("|") for line in f if line.startswith("| [`") and ".py`](" in line]
+    assert len(rows) == 3
+    for row in rows:
+        script, lines, (cls, method) = row[1].split("`")[1], int(row[3]), row[4].strip(" `").split(".")
+        with open(os.path.join(ROOT, script)) as f:
+            text = f.read()
+        assert lines == len(text.splitlines()), script
+        assert f"class {cls}" in text and f"    def {method}(" in text, script
