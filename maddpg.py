@@ -384,7 +384,7 @@ def main(args) -> None:
     start_step, updates, ep_return = 0, 0, 0.0  # updates: critic updates so far, the paper's t
     if ckpt:
         read_saved(args.resume, "resume", spec, args.env_id)  # a checkpoint of this task
-        restore(ckpt, learner, rb, (env, eval_env), mechanisms)
+        restore(ckpt, args.resume, learner, rb, (env, eval_env), mechanisms)
         start_step, updates, ep_return, obs_np = (ckpt[k] for k in ("global_step", "train_step", "ep_return", "obs"))
     run_dir, writer = open_run(args, ckpt)  # runs/<run_name>/: TensorBoard, eval.csv, checkpoint.pt, the model
     clock = {"start": time.time() - (ckpt["elapsed"] if ckpt else 0.0), "learn_step": None}  # SPS and the ETA
@@ -861,13 +861,13 @@ def run_state(args, spec, learner, rb, envs, mechanisms: dict) -> dict:
     return state | {name: m.state_dict() if m else None for name, m in mechanisms.items()}
 
 
-def restore(ckpt: dict, learner, rb, envs, mechanisms: dict):
+def restore(ckpt: dict, path: str, learner, rb, envs, mechanisms: dict):
     """Everything `run_state` saved, back in place."""
     try:
         for key, value in ckpt["learner"].items():
             getattr(learner, key).load_state_dict(value)
     except (RuntimeError, KeyError, ValueError, AttributeError) as e:
-        fail("resume", f"{ckpt['args']['resume']}: its networks do not fit this task ({type(e).__name__})")
+        fail("resume", f"{path}: its networks do not fit this task ({type(e).__name__})")
     rb.load_state_dict(ckpt["buffer"])
     rb.draws = ckpt["train_step"]  # one batch per training step
     for env, state in zip(envs, ckpt["envs"]):
@@ -882,7 +882,7 @@ def restore(ckpt: dict, learner, rb, envs, mechanisms: dict):
     for name, mechanism in mechanisms.items():
         mechanism.load_state_dict(ckpt[name]) if mechanism else None
     empty = "" if "storage" in ckpt["buffer"] else " with an empty replay buffer (not an exact resume)"
-    say(f"resuming {os.path.dirname(os.path.abspath(ckpt['args']['resume']))} at step {ckpt['global_step']}{empty}")
+    say(f"resuming {os.path.dirname(os.path.abspath(path))} at step {ckpt['global_step']}{empty}")
 
 
 def save_checkpoint(path: str, state: dict):

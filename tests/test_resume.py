@@ -40,7 +40,7 @@ def test_ctrl_c_then_resume_equals_uninterrupted(script, tmp_path):
     assert len(eval_csv(tmp_path / "b").splitlines()) < 9  # it really stopped early
     assert "without the replay buffer" not in out and "with the replay buffer" in out  # --checkpoint-buffer
     res = run_script(script, ["--resume", ckpt], tmp_path / "b")  # the env id comes from the checkpoint
-    assert "resuming" in res.stdout and "empty replay buffer" not in res.stdout
+    assert f"resuming {os.path.dirname(ckpt)} at step" in res.stdout and "empty replay buffer" not in res.stdout
     assert eval_csv(tmp_path / "b") == eval_csv(tmp_path / "a")
     assert not glob.glob(str(tmp_path / "b" / "runs" / "*" / "*.tmp"))  # atomic writes leave no temp file
     # TensorBoard too: every evaluation of the uninterrupted run, at its step, with its value
