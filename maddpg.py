@@ -595,6 +595,7 @@ class EnvSpec:
 
     def __init__(self, env):
         self.agents = list(env.possible_agents)
+        self.agent_set = set(self.agents)  # obs_array's check, without a new set per step
         self.n = len(self.agents)
         self.obs_dims = [int(np.prod(env.observation_space(a).shape)) for a in self.agents]
         self.act_dims = [int(np.prod(env.action_space(a).shape)) for a in self.agents]
@@ -610,7 +611,7 @@ class EnvSpec:
 
     def obs_array(self, obs: dict) -> np.ndarray:
         """Observations dict -> zero-padded float32 array [n, obs_pad]."""
-        if obs.keys() != set(self.agents):  # an agent left or joined before the episode's end
+        if obs.keys() != self.agent_set:  # an agent left or joined before the episode's end
             sys.exit(f"error: the env's agents changed during an episode ({', '.join(obs)}); all must act to its end")
         out = np.zeros((self.n, self.obs_pad), dtype=np.float32)
         for i, a in enumerate(self.agents):
