@@ -74,7 +74,8 @@ class Args:
     load: str = ""  # path of a `.cleanrl_model` file (or a checkpoint) whose actors to load
     eval_only: bool = False  # evaluate the actors of `--load` for `--eval-episodes` episodes and exit
     threads: int = 1  # number of torch CPU threads
-    cuda: bool = False  # if toggled, use CUDA when available (64-64 MLPs are usually fastest on the CPU)
+    cuda: bool = False  # if toggled, use CUDA when available (docs/speed.md: what a GPU buys for these networks)
+    compile: bool = False  # torch.compile the losses (with --cuda: CUDA graphs); the same maths (docs/speed.md)
     track: bool = False  # if toggled, this experiment will be tracked with Weights and Biases
     wandb_project_name: str = "cleanRL"  # the wandb's project name
     wandb_entity: str = ""  # the entity (team) of wandb's project (empty: your default entity)
@@ -259,6 +260,8 @@ class MATD3:
         self.own_rows = torch.tensor(rows, device=device)
         self.own_mask = spec.act_mask.to(device)[..., None]  # [n, act_pad, 1]
         self.agent_ids = torch.arange(n, device=device)[:, None]  # [n, 1]: picks agent i's critic weights
+        if args.compile:  # the two losses and their backward compiled; the optimiser steps stay eager
+            self.critic_loss, self.actor_loss = compiled(self.critic_loss, device), compiled(self.actor_loss, device)
 
     def joint(self, obs, act):
         """Padded obs [..., n, obs_pad] and actions [..., n, act_pad] -> critic input [..., critic_in]."""
@@ -283,28 +286,27 @@ class MATD3:
         q1 = self.qf1(self.joint(batch["obs"], batch["act"]).expand(self.n, -1, -1)).squeeze(-1)
         return (q1 - self.td_target(batch)).abs()
 
-    def update_critic(self, batch, weights):
-        """One critic step, loss `mean(w (y - Q)^2)` per critic (w: IS weights [B], ones for uniform replay).
-
-        Returns the per-critic losses [2n] (Q1 rows, then Q2) and the TD error |y - Q1| [n, B] (docs/reading.md
-        section 6).
-        """
-        n, args = self.n, self.args
+    def critic_loss(self, batch, weights):
+        """Losses `mean(w (y - Q)^2)` [2n] (Q1 rows, then Q2; w: IS weights [B]), the TD error |y - Q1| [n, B]."""
+        n = self.n
         y = self.td_target(batch)  # [n, B]
         q_in = self.joint(batch["obs"], batch["act"]).expand(n, -1, -1)
         residual = torch.cat([self.qf1(q_in), self.qf2(q_in)]).squeeze(-1) - y.repeat(2, 1)  # [2n, B]
-        qf_loss = (residual.square() * weights).mean(1)  # [2n]
+        return (residual.square() * weights).mean(1), residual[:n].detach().abs()
+
+    def update_critic(self, batch, weights):
+        """One step of both critics on `critic_loss`; returns its losses [2n] and TD error [n, B]."""
+        qf_loss, td_abs = self.critic_loss(batch, weights)
         check_finite("critic_loss", qf_loss)  # before any step or mechanism reads the TD error
         grads = torch.autograd.grad(qf_loss.sum(), self.qf_params)
-        clip_grad_norm_per_agent_(grads, args.max_grad_norm, n)
+        clip_grad_norm_per_agent_(grads, self.args.max_grad_norm, self.n)
         for p, g in zip(self.qf_params, grads):
             p.grad = g
         self.qf_optimizer.step()
-        return qf_loss.detach(), residual[:n].detach().abs()
+        return qf_loss.detach(), td_abs
 
-    def update_actor(self, batch):
-        """Actor loss i: `-Q1_i(s, a_1, .., mu_i(o_i), .., a_n)`, others' actions from the batch; then every
-        target network moves by tau (docs/reading.md section 3)."""
+    def actor_loss(self, batch):
+        """Actor loss i [n]: `-Q1_i(s, a_1, .., mu_i(o_i), .., a_n)`, the others' actions from the batch."""
         n = self.n
         pi = self.actor(batch["obs"].transpose(0, 1))  # [n, B, act_pad]
         # Agent i's action enters Q1_i's first layer linearly, so Q1_i's layer-1 pre-activation is the
@@ -314,11 +316,14 @@ class MATD3:
         q_in = self.joint(batch["obs"], batch["act"]).expand(n, -1, -1)
         w_own = layer1.weight[self.agent_ids, self.own_rows] * self.own_mask  # [n, act_pad, H]
         h = torch.baddbmm(layer1(q_in), pi - batch["act"].transpose(0, 1), w_own)
-        q1 = self.qf1.forward_from_first(h)
-        actor_loss = -q1.mean(dim=(1, 2))  # [n]
+        return -self.qf1.forward_from_first(h).mean(dim=(1, 2))
+
+    def update_actor(self, batch):
+        """One step of the actors on `actor_loss`; then every target network moves by tau (reading.md section 3)."""
+        actor_loss = self.actor_loss(batch)
         check_finite("actor_loss", actor_loss)
         grads = torch.autograd.grad(actor_loss.sum(), self.actor_params)
-        clip_grad_norm_per_agent_(grads, self.args.max_grad_norm, n)
+        clip_grad_norm_per_agent_(grads, self.args.max_grad_norm, self.n)
         for p, g in zip(self.actor_params, grads):
             p.grad = g
         self.actor_optimizer.step()
@@ -621,6 +626,31 @@ def check_finite(name: str, value: torch.Tensor):
         raise NonFiniteLoss(f"{name} {value.tolist()}")
 
 
+def compiled(fn, device):
+    """--compile: `fn` through torch.compile, one graph (on CUDA with CUDA graphs), drawing the random numbers that
+    eager draws; where it cannot compile (no C++ compiler, an old torch, ...), one line and `fn` runs eagerly."""
+    import torch._inductor.config
+
+    torch._inductor.config.fallback_random = True  # torch's own RNG: the run of the same seed, up to rounding
+    graph, first = torch.compile(fn, fullgraph=True, mode="reduce-overhead" if device.type == "cuda" else None), True
+
+    def call(*args):
+        nonlocal graph, first
+        if not first:
+            return graph(*args)
+        first, start = False, time.time()
+        try:
+            out = graph(*args)
+        except Exception as e:  # it fails while compiling, before it runs: nothing drawn, nothing changed
+            say(f"warning: --compile: {fn.__name__} runs eagerly ({type(e).__name__}: {str(e).strip()[:200]})")
+            graph = fn
+            return fn(*args)
+        say(f"--compile: {fn.__name__} compiled in {time.time() - start:.1f}s")
+        return out
+
+    return call
+
+
 # --- Evaluation and its files (docs/reading.md sections 4-5) ---
 def paper_return(env_id: str, team_return: float, n_agents: int, steps: int = MAX_CYCLES):
     """The paper's (old OpenAI MPE) return scale, docs/reading.md section 4; None where it is not defined."""
@@ -765,8 +795,8 @@ def load_actor(path: str, spec: EnvSpec, env_id: str, device):
 
 
 def resume_args(args):
-    """--resume CKPT: (the flags its run was started with, the checkpoint), else (args, None). --threads, --cuda, the
-    W&B flags and a larger --total-timesteps may change (no schedule depends on the total); others given are ignored."""
+    """--resume CKPT: (the flags its run was started with, the checkpoint), else (args, None). --threads, --cuda,
+    --compile, the W&B flags and a larger --total-timesteps (no schedule reads it) may change; others are ignored."""
     if not args.resume:
         return args, None
     ckpt, script = read_saved(args.resume, "resume"), os.path.basename(__file__)
@@ -775,7 +805,7 @@ def resume_args(args):
     if ckpt["script"] != script:
         fail("resume", f"{args.resume} was written by {ckpt['script']}, not {script}")
     given = [t[2:].split("=")[0].replace("-", "_").removeprefix("no_") for t in sys.argv[1:] if t.startswith("--")]
-    own = ["resume", "threads", "cuda", "track", "wandb_project_name", "wandb_entity"]
+    own = ["resume", "threads", "cuda", "compile", "track", "wandb_project_name", "wandb_entity"]
     own += ["total_timesteps"] * ("total_timesteps" in given)
     if "env_id" in given and args.env_id != ckpt["env_id"]:
         fail("resume", f"{args.resume} was written for --env-id {ckpt['env_id']}, not {args.env_id}")

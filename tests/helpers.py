@@ -11,9 +11,9 @@ TINY = ["--total-timesteps", "300", "--learning-starts", "64", "--batch-size", "
         "--eval-every", "150", "--eval-episodes", "1"]
 
 
-def run_script(script, args, cwd, check=True, timeout=600):
+def run_script(script, args, cwd, check=True, timeout=600, env=None):
     out = subprocess.run([sys.executable, os.path.join(ROOT, script), *args], cwd=cwd, capture_output=True,
-                         text=True, timeout=timeout)
+                         text=True, timeout=timeout, env=env)
     if check and out.returncode != 0:
         raise AssertionError(f"{script} {' '.join(args)} failed:\n{out.stdout}\n{out.stderr}")
     return out

@@ -12,7 +12,7 @@ SCRIPTS = ["maddpg.py", "matd3.py", "matd3_ahd.py"]
 # The pieces that must be shared, and by which scripts (so that renaming one copy cannot hide a difference).
 ALL = """EVAL_SEED_OFFSET EXIT_STOPPED COMMON_RULES say fail parse_args check_args ENV_IDS make_env EnvSpec setup
 user_env BatchedLinear BatchedMLP clip_grad_norm_per_agent_ make_adam soft_update_ linear_schedule ReplayBuffer
-check_buffer_memory check_finite paper_return evaluate write_gif log_eval evaluate_saved
+check_buffer_memory check_finite compiled paper_return evaluate write_gif log_eval evaluate_saved
 open_run model_record read_saved load_actor resume_args env_state set_env_state run_state restore
 save_checkpoint StopFlag end_run""".split()
 EXPECTED = {
