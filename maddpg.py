@@ -685,7 +685,7 @@ def compiled(fn, device):
             say(f"warning: --compile: {fn.__name__} runs eagerly ({type(e).__name__}: {str(e).strip()[:200]})")
             graph = fn
             return fn(*args)
-        say(f"--compile: {fn.__name__} compiled in {time.time() - start:.1f}s")
+        say(f"--compile: {fn.__name__} forward compiled in {time.time() - start:.1f}s (its backward: on first use)")
         return out
 
     return call

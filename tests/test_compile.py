@@ -69,7 +69,8 @@ def test_compiled_updates_match_eager_and_do_not_recompile(module, env_id, is_we
     with torch._dynamo.config.patch(error_on_recompile=True):  # warmed up: no new graph for the same shapes
         train(fast, batches[50:], seed=8)
     out = capsys.readouterr().out
-    assert "critic_loss compiled in" in out and "actor_loss compiled in" in out, out  # fullgraph: no graph break
+    # compiled (fullgraph: a graph break would have raised, and the losses would run eagerly)
+    assert "critic_loss forward compiled in" in out and "actor_loss forward compiled in" in out, out
     assert "runs eagerly" not in out, out
 
 
