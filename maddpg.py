@@ -288,7 +288,7 @@ class MADDPG:
         for p, g in zip(self.qf_params, grads):
             p.grad = g
         self.qf_optimizer.step()
-        return qf_loss.detach(), td_abs
+        return qf_loss.detach().clone(), td_abs.clone()  # copies: a CUDA graph's next replay reuses its outputs
 
     def actor_loss(self, batch):
         """Actor loss i [n]: `-Q_i(s, a_1, .., mu_i(o_i), .., a_n)`, the others' actions from the batch."""
@@ -314,7 +314,7 @@ class MADDPG:
         self.actor_optimizer.step()
         soft_update_(self.target_actor, self.actor, self.args.tau)
         soft_update_(self.target_qf, self.qf, self.args.tau)
-        return actor_loss.detach()
+        return actor_loss.detach().clone()
 
 
 # --- AEP: the adaptive exploration policy, Eq. 6 and Eq. 7 (docs/reading.md section 7) ---

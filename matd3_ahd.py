@@ -327,7 +327,7 @@ class MATD3:
         for p, g in zip(self.qf_params, grads):
             p.grad = g
         self.qf_optimizer.step()
-        return qf_loss.detach(), td_abs
+        return qf_loss.detach().clone(), td_abs.clone()  # copies: a CUDA graph's next replay reuses its outputs
 
     def actor_loss(self, batch):
         """Actor loss i [n]: `-Q1_i(s, a_1, .., mu_i(o_i), .., a_n)`, the others' actions from the batch."""
@@ -353,7 +353,7 @@ class MATD3:
         self.actor_optimizer.step()
         for target, net in ((self.target_actor, self.actor), (self.target_qf1, self.qf1), (self.target_qf2, self.qf2)):
             soft_update_(target, net, self.args.tau)
-        return actor_loss.detach()
+        return actor_loss.detach().clone()
 
 
 # --- AEP: the adaptive exploration policy, Eq. 6 and Eq. 7 (docs/reading.md section 7) ---

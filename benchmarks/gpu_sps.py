@@ -24,6 +24,7 @@ import torch
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPTS = ["matd3.py", "maddpg.py", "matd3_ahd.py"]
 CONFIGS = {"CPU eager": [], "GPU eager": ["--cuda"], "GPU compiled": ["--cuda", "--compile"]}
+TIMEOUT = 150  # seconds per run
 
 
 def timed_run(script, flags, steps, results, key):
@@ -34,52 +35,64 @@ def timed_run(script, flags, steps, results, key):
     at, lines = {}, []
     with tempfile.TemporaryDirectory() as tmp:
         proc = subprocess.Popen(cmd, cwd=tmp, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        timer = threading.Timer(TIMEOUT, proc.kill)  # a hung run costs at most this, the others still run
+        timer.start()
         for line in proc.stdout:
             lines.append(line.rstrip())
             match = re.match(r"step=(\d+) ", line)
             if match:
                 at[int(match.group(1))] = time.perf_counter()
         proc.wait()
+        timer.cancel()
     if proc.returncode != 0 or not {1000, 1500, total} <= set(at):
-        results[key] = "failed: " + " | ".join(lines[-5:])
+        results[key] = f"failed (exit {proc.returncode}): " + " | ".join(lines[-3:])[-300:]
         return
-    compiled = [line for line in lines if line.startswith(("--compile", "warning"))]
-    results[key] = (steps / (at[total] - at[1500]), at[1500] - at[1000], compiled)
+    notes = [line for line in lines if line.startswith(("--compile", "warning")) or "cudagraph" in line]
+    results[key] = (steps / (at[total] - at[1500]), at[1500] - at[1000], notes)
+
+
+def cell(result):
+    return result if isinstance(result, str) else f"{result[0]:.0f}"
 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=1000, help="env steps measured after the warm-up (x 500)")
+    parser.add_argument("--write", default="", help="also write the table to this file")
     cli = parser.parse_args()
     if cli.steps <= 0 or cli.steps % 500:
         sys.exit("error: --steps must be a positive multiple of 500")
     if not torch.cuda.is_available():
         sys.exit("error: no CUDA GPU (torch.cuda.is_available() is False)")
-    print(f"GPU {torch.cuda.get_device_name()}, torch {torch.__version__} (CUDA {torch.version.cuda}), "
-          f"{os.cpu_count()} CPU cores; simple_spread_v3, batch 1024, {cli.steps} steps measured", flush=True)
-    results = {}
+    header = (
+        f"GPU {torch.cuda.get_device_name()}, torch {torch.__version__} (CUDA {torch.version.cuda}), "
+        f"{os.cpu_count()} CPU cores; simple_spread_v3, batch 1024, {cli.steps} steps measured"
+    )
+    print(header, flush=True)
+    results, table = {}, []
     cpu_runs = [threading.Thread(target=timed_run, args=(s, [], cli.steps, results, (s, "CPU eager"))) for s in SCRIPTS]
     for thread in cpu_runs:
         thread.start()
-    for script in SCRIPTS:
+    for script in SCRIPTS:  # one GPU run at a time; each script's GPU row as soon as it has one
         for name in ("GPU eager", "GPU compiled"):
-            start = time.time()
             timed_run(script, CONFIGS[name], cli.steps, results, (script, name))
-            print(f"  {script} {name}: {time.time() - start:.0f}s", flush=True)
+        (gpu, fast) = (results[(script, name)] for name in ("GPU eager", "GPU compiled"))
+        print(f"{script}: GPU eager {cell(gpu)}, GPU compiled {cell(fast)}", flush=True)
     for thread in cpu_runs:
         thread.join()
-    print("\n| script | CPU eager | GPU eager | GPU compiled | GPU compiled / eager | warm-up: eager, compiled |")
-    print("|---|---|---|---|---|---|")
+    table.append("| script | CPU eager | GPU eager | GPU compiled | GPU compiled / eager | warm-up: eager, compiled |")
+    table.append("|---|---|---|---|---|---|")
     for script in SCRIPTS:
-        row = [results[(script, name)] for name in CONFIGS]
-        if any(isinstance(r, str) for r in row):
-            print(f"| {script} | " + " | ".join(r if isinstance(r, str) else f"{r[0]:.0f}" for r in row) + " |")
-            continue
-        (cpu, _, _), (gpu, warm, _), (fast, warm_fast, _) = row
-        print(f"| {script} | {cpu:.0f} | {gpu:.0f} | {fast:.0f} | {fast / gpu:.2f}x | {warm:.1f}s, {warm_fast:.1f}s |")
-    print("\nsteps/s: env steps per second from step 1500 on (one update per step); warm-up: seconds from step 1000")
-    print("to 1500 (the first 475 updates; compiling happens there). Compile lines of the compiled runs:")
+        cpu, gpu, fast = (results[(script, name)] for name in CONFIGS)
+        ratio = f"{fast[0] / gpu[0]:.2f}x" if not isinstance(gpu, str) and not isinstance(fast, str) else "-"
+        warm = f"{gpu[1]:.1f}s, {fast[1]:.1f}s" if ratio != "-" else "-"
+        table.append(f"| {script} | {cell(cpu)} | {cell(gpu)} | {cell(fast)} | {ratio} | {warm} |")
+    table += ["", "steps/s: env steps per second from step 1500 on (one update per step, evaluations included);"]
+    table += ["warm-up: seconds from step 1000 to 1500 (the first 475 updates; compiling happens there). Notes:"]
     for script in SCRIPTS:
         result = results[(script, "GPU compiled")]
-        for line in result[2] if not isinstance(result, str) else []:
-            print(f"  {script}: {line}")
+        table += [f"  {script}: {line}" for line in (result[2] if not isinstance(result, str) else [])]
+    print("\n" + "\n".join(table))
+    if cli.write:
+        with open(cli.write, "w") as f:
+            f.write(header + "\n\n" + "\n".join(table) + "\n")

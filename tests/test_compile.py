@@ -32,9 +32,9 @@ def train(learner, batches, seed):
     losses = []
     for k, (batch, weights) in enumerate(batches):
         qf_loss, td_abs = learner.update_critic(batch, weights)
-        losses += [qf_loss.clone(), td_abs.mean(1)]  # a CUDA graph's next replay overwrites its outputs
         if k % 2:
-            losses.append(learner.update_actor(batch).clone())
+            losses.append(learner.update_actor(batch))
+        losses += [qf_loss, td_abs]  # kept past later updates (CUDA graphs reuse their outputs' memory)
     return losses
 
 
@@ -68,6 +68,8 @@ def test_compiled_updates_match_eager_and_do_not_recompile(module, env_id, is_we
 
     with torch._dynamo.config.patch(error_on_recompile=True):  # warmed up: no new graph for the same shapes
         train(fast, batches[50:], seed=8)
+    if device == "cuda":  # CUDA graphs were used, not skipped
+        assert torch._dynamo.utils.counters["inductor"]["cudagraph_skips"] == 0
     out = capsys.readouterr().out
     # compiled (fullgraph: a graph break would have raised, and the losses would run eagerly)
     assert "critic_loss forward compiled in" in out and "actor_loss forward compiled in" in out, out

@@ -27,4 +27,5 @@ def test_cuda_compile_trains_with_both_losses_compiled(script, tmp_path):
     out = run_script(script, [*TINY, *CASES[script], "--cuda", "--compile"], tmp_path)
     assert "critic_loss forward compiled in" in out.stdout and "actor_loss forward compiled in" in out.stdout, out.stdout
     assert "runs eagerly" not in out.stdout and "no GPU is available" not in out.stdout, out.stdout
+    assert "skipping cudagraphs" not in out.stderr, out.stderr
     assert len(read_eval(run_dir(tmp_path))) == 2
