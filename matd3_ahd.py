@@ -1038,19 +1038,20 @@ def check_finite(name: str, value: torch.Tensor):
 def compiled(fn, device):
     """--compile: `fn` through torch.compile, one graph (on CUDA with CUDA graphs), drawing the random numbers that
     eager draws; where it cannot compile (no C++ compiler, an old torch, ...), one line and `fn` runs eagerly."""
-    import torch._inductor.config
-
-    torch._inductor.config.fallback_random = True  # torch's own RNG: the run of the same seed, up to rounding
-    graph, first = torch.compile(fn, fullgraph=True, mode="reduce-overhead" if device.type == "cuda" else None), True
+    graph = None  # made at the first call, which compiles
 
     def call(*args):
-        nonlocal graph, first
-        if not first:
+        nonlocal graph
+        if graph is not None:
             return graph(*args)
-        first, start = False, time.time()
-        try:
+        start = time.time()
+        try:  # a failure comes while compiling, before anything runs: nothing drawn, nothing changed
+            import torch._inductor.config
+
+            torch._inductor.config.fallback_random = True  # torch's own RNG: the run of the same seed, up to rounding
+            graph = torch.compile(fn, fullgraph=True, mode="reduce-overhead" if device.type == "cuda" else None)
             out = graph(*args)
-        except Exception as e:  # it fails while compiling, before it runs: nothing drawn, nothing changed
+        except Exception as e:
             say(f"warning: --compile: {fn.__name__} runs eagerly ({type(e).__name__}: {str(e).strip()[:200]})")
             graph = fn
             return fn(*args)

@@ -86,3 +86,17 @@ def test_a_failed_compile_runs_eagerly_with_one_line(tmp_path):
     assert len(warnings) == 2 and all("runs eagerly" in w for w in warnings), failed.stdout
     assert "Traceback" not in failed.stderr, failed.stderr
     assert read_eval(run_dir(tmp_path / "compile")) == read_eval(run_dir(tmp_path / "eager")), plain.stdout
+
+
+@pytest.mark.parametrize("module", [matd3, maddpg, matd3_ahd])
+def test_a_torch_that_cannot_compile_runs_eagerly(module, monkeypatch, capsys):
+    """torch.compile itself refusing (an old torch, a Python its dynamo does not support): one line, eager results."""
+
+    def refuse(*args, **kwargs):
+        raise RuntimeError("Dynamo is not supported on this Python")
+
+    monkeypatch.setattr(torch, "compile", refuse)
+    square = module.compiled(lambda x: x * x, torch.device("cpu"))
+    assert square(torch.tensor(3.0)) == 9.0 and square(torch.tensor(4.0)) == 16.0
+    out = capsys.readouterr().out
+    assert out.count("\n") == 1 and "runs eagerly (RuntimeError: Dynamo is not supported" in out, out
