@@ -2,6 +2,7 @@
 (--cuda --compile), and the cost of compiling; benchmarks/gpu_check.sh runs it on a GPU machine.
 
     python benchmarks/gpu_sps.py --steps 1000
+    python benchmarks/gpu_sps.py --cpu             # no GPU: CPU eager against CPU compiled, one run at a time
 
 Each run is a fresh process of the real script with its defaults (learning from step 1025, one critic update per
 env step), evaluating every 500 steps. The time of each progress line is taken as it arrives: "warm-up" is the wall
@@ -59,9 +60,26 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=1000, help="env steps measured after the warm-up (x 500)")
     parser.add_argument("--write", default="", help="also write the table to this file")
+    parser.add_argument("--cpu", action="store_true", help="CPU eager against CPU --compile (no GPU needed)")
     cli = parser.parse_args()
     if cli.steps <= 0 or cli.steps % 500:
         sys.exit("error: --steps must be a positive multiple of 500")
+    if cli.cpu:
+        print(f"torch {torch.__version__}, {os.cpu_count()} CPU cores, one torch thread; simple_spread_v3, batch 1024")
+        print(
+            "| script | CPU eager | CPU compiled | compiled / eager | warm-up: eager, compiled |\n|---|---|---|---|---|"
+        )
+        for script in SCRIPTS:
+            results = {}
+            for name, flags in (("eager", []), ("compiled", ["--compile"])):
+                timed_run(script, flags, cli.steps, results, name)
+            eager, fast = results["eager"], results["compiled"]
+            if isinstance(eager, str) or isinstance(fast, str):
+                print(f"| {script} | {cell(eager)} | {cell(fast)} | - | - |", flush=True)
+                continue
+            ratio, warm = f"{fast[0] / eager[0]:.2f}x", f"{eager[1]:.1f}s, {fast[1]:.1f}s"
+            print(f"| {script} | {eager[0]:.1f} | {fast[0]:.1f} | {ratio} | {warm} |", flush=True)
+        sys.exit()
     if not torch.cuda.is_available():
         sys.exit("error: no CUDA GPU (torch.cuda.is_available() is False)")
     header = (
