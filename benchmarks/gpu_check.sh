@@ -42,11 +42,11 @@ done
 python3 -c "import torch; assert torch.cuda.is_available(), 'no CUDA GPU'; print('torch', torch.__version__)"
 
 start=$SECONDS
-timeout 320 python3 benchmarks/gpu_sps.py --steps 1000 --write "$out/gpu_sps.md" || echo "gpu_sps.py: exit $?"
+timeout 360 python3 benchmarks/gpu_sps.py --steps 1000 --write "$out/gpu_sps.md" || echo "gpu_sps.py: exit $?"
 echo "speed table: $((SECONDS - start)) s"
 start=$SECONDS
 # the CUDA tests and the GPU half of test_compile.py (its CPU half runs everywhere); one line per test
-timeout 200 python3 -m pytest -v --tb=line -p no:cacheprovider -n 8 --durations=5 \
+timeout 150 python3 -m pytest -v --tb=line -p no:cacheprovider -n 8 --durations=5 \
     tests/test_cuda.py tests/test_compile.py -k "cuda" 2>&1 | grep -E "PASSED|FAILED|ERROR|SKIPPED|passed|failed|^E |Error" \
     || echo "CUDA tests: exit $?"
 echo "CUDA tests: $((SECONDS - start)) s"
