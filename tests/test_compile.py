@@ -4,17 +4,23 @@ where compiling fails, one line and the run goes on eagerly, the same run as wit
 
 import dataclasses
 import os
+import shutil
 
 import pytest
 import torch
+from helpers import TINY, read_eval, run_dir, run_script
+from test_equivalence import random_transitions
 
 import maddpg
 import matd3
 import matd3_ahd
-from helpers import TINY, read_eval, run_dir, run_script
-from test_equivalence import random_transitions
 
-DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU"))]
+DEVICES = [
+    pytest.param(
+        "cpu", marks=pytest.mark.skipif(not shutil.which(os.environ.get("CXX", "g++")), reason="no C++ compiler")
+    ),
+    pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")),
+]
 CASES = [  # (script, task): heterogeneous agents (the index_select path), homogeneous, IS weights
     (matd3, "simple_speaker_listener_v4", False),
     (maddpg, "simple_spread_v3", False),
@@ -23,7 +29,9 @@ CASES = [  # (script, task): heterogeneous agents (the index_select path), homog
 
 
 def parameters(learner):
-    return [p.detach().clone() for k, v in vars(learner).items() if isinstance(v, torch.nn.Module) for p in v.parameters()]
+    return [
+        p.detach().clone() for k, v in vars(learner).items() if isinstance(v, torch.nn.Module) for p in v.parameters()
+    ]
 
 
 def train(learner, batches, seed):

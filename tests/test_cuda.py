@@ -25,7 +25,9 @@ def test_a_checkpoint_moves_between_gpu_and_cpu(script, first, then, tmp_path):
 @pytest.mark.parametrize("script", sorted(CASES))
 def test_cuda_compile_trains_with_both_losses_compiled(script, tmp_path):
     out = run_script(script, [*TINY, *CASES[script], "--cuda", "--compile"], tmp_path)
-    assert "critic_loss forward compiled in" in out.stdout and "actor_loss forward compiled in" in out.stdout, out.stdout
+    assert "critic_loss forward compiled in" in out.stdout and "actor_loss forward compiled in" in out.stdout, (
+        out.stdout
+    )
     assert "runs eagerly" not in out.stdout and "no GPU is available" not in out.stdout, out.stdout
     assert "skipping cudagraphs" not in out.stderr, out.stderr
     assert len(read_eval(run_dir(tmp_path))) == 2
