@@ -288,7 +288,7 @@ class MADDPG:
         for p, g in zip(self.qf_params, grads):
             p.grad = g
         self.qf_optimizer.step()
-        return qf_loss.detach().clone(), td_abs.clone()  # copies: a CUDA graph's next replay reuses its outputs
+        return qf_loss.detach(), td_abs
 
     def actor_loss(self, batch):
         """Actor loss i [n]: `-Q_i(s, a_1, .., mu_i(o_i), .., a_n)`, the others' actions from the batch."""
@@ -314,7 +314,7 @@ class MADDPG:
         self.actor_optimizer.step()
         soft_update_(self.target_actor, self.actor, self.args.tau)
         soft_update_(self.target_qf, self.qf, self.args.tau)
-        return actor_loss.detach().clone()
+        return actor_loss.detach()
 
 
 # --- AEP: the adaptive exploration policy, Eq. 6 and Eq. 7 (docs/reading.md section 7) ---
@@ -669,19 +669,22 @@ def check_finite(name: str, value: torch.Tensor):
 def compiled(fn, device):
     """--compile: `fn` through torch.compile, one graph (on CUDA with CUDA graphs), drawing the random numbers that
     eager draws; where it cannot compile (no C++ compiler, an old torch, ...), one line and `fn` runs eagerly."""
-    graph = None  # made at the first call, which compiles
+    graph, cuda_graphs = None, device.type == "cuda"  # the graph: made at the first call, which compiles
+
+    def copies(out):  # a CUDA graph's next replay reuses its outputs' memory: copies outlive it
+        return (tuple(t.clone() for t in out) if isinstance(out, tuple) else out.clone()) if cuda_graphs else out
 
     def call(*args):
         nonlocal graph
         if graph is not None:
-            return graph(*args)
+            return copies(graph(*args))
         start = time.time()
         try:  # a failure comes while compiling, before anything runs: nothing drawn, nothing changed
             import torch._inductor.config
 
             torch._inductor.config.fallback_random = True  # torch's own RNG: the run of the same seed, up to rounding
-            graph = torch.compile(fn, fullgraph=True, mode="reduce-overhead" if device.type == "cuda" else None)
-            out = graph(*args)
+            graph = torch.compile(fn, fullgraph=True, mode="reduce-overhead" if cuda_graphs else None)
+            out = copies(graph(*args))
         except Exception as e:
             say(f"warning: --compile: {fn.__name__} runs eagerly ({type(e).__name__}: {str(e).strip()[:200]})")
             graph = fn
