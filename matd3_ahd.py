@@ -1044,7 +1044,7 @@ def compiled(fn, device):
         return (tuple(t.clone() for t in out) if isinstance(out, tuple) else out.clone()) if cuda_graphs else out
 
     def call(*args):
-        nonlocal graph
+        nonlocal graph, cuda_graphs
         if graph is not None:
             return copies(graph(*args))
         start = time.time()
@@ -1056,7 +1056,7 @@ def compiled(fn, device):
             out = copies(graph(*args))
         except Exception as e:
             say(f"warning: --compile: {fn.__name__} runs eagerly ({type(e).__name__}: {str(e).strip()[:200]})")
-            graph = fn
+            graph, cuda_graphs = fn, False  # eager outputs need no copies
             return fn(*args)
         say(f"--compile: {fn.__name__} forward compiled in {time.time() - start:.1f}s (its backward: on first use)")
         return out

@@ -108,3 +108,16 @@ def test_a_torch_that_cannot_compile_runs_eagerly(module, monkeypatch, capsys):
     assert square(torch.tensor(3.0)) == 9.0 and square(torch.tensor(4.0)) == 16.0
     out = capsys.readouterr().out
     assert out.count("\n") == 1 and "runs eagerly (RuntimeError: Dynamo is not supported" in out, out
+
+
+@pytest.mark.parametrize("module", [matd3, maddpg, matd3_ahd])
+def test_an_eager_fallback_on_cuda_does_not_copy_outputs(module, monkeypatch):
+    """The copies that outlive a CUDA graph's replay are for a graph: once the losses run eagerly, none are made."""
+
+    def refuse(*args, **kwargs):
+        raise RuntimeError("Dynamo is not supported on this Python")
+
+    monkeypatch.setattr(torch, "compile", refuse)
+    loss = torch.tensor(1.0)
+    fixed = module.compiled(lambda: loss, torch.device("cuda"))  # the device only decides on CUDA graphs here
+    assert fixed() is loss and fixed() is loss and fixed() is loss
